@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,24 +17,13 @@ from evperiscope.io.hdf5 import Hdf5EventSource, Hdf5Writer, write_hdf5
 from evperiscope.io.prophesee import RawEventSource, write_raw
 from evperiscope.io.tum import read_tum, write_tum
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+from _util import random_events, real_path
+
+_real = real_path
 
 
-def _real(rel):
-    p = REAL / rel
-    if not p.exists():
-        pytest.skip(f"real recording not found: {p} (they live outside the project)")
-    return p
-
-
-def _events(n, seed, width=640, height=480, t0=1_700_000_000_000_000, span_us=500_000):
-    rng = np.random.default_rng(seed)
-    ev = np.empty(n, dtype=EVENT_DTYPE)
-    ev["x"] = rng.integers(0, width, n)
-    ev["y"] = rng.integers(0, height, n)
-    ev["t"] = t0 + np.sort(rng.integers(0, span_us, n))
-    ev["p"] = rng.integers(0, 2, n)
-    return ev
+def _events(n, seed, width=640, height=480, t0=1_700_000_000_000_000, span_us=500000):
+    return random_events(n, seed, width, height, t0, span_us)
 
 
 def _read_all(src):
