@@ -33,7 +33,7 @@ from ..config import Config
 from ..events import Window
 from ..messages import VehicleAction, VelocityCommand
 from ..observe import Frame, ObserverGroup, RunInfo
-from .controller import within_limits
+from .controller import feedforward_from_ugv, within_limits
 from .link import McapCommandLog, SimLink
 from .mission import Mission, VehicleState
 from .pid import wrap_pi
@@ -115,7 +115,7 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
         land_after_s: float | None = None, settle_s: float = 3.0, stop_after_touchdown_s: float | None = 1.0,
         score_s: float | None = None, start_on_pad: bool = False, control=None, progress: bool = False,
         sim_kwargs: dict[str, Any] | None = None, mavlink_port: int | None = None,
-        ugv_driver=None) -> dict[str, Any]:
+        ugv_driver=None, ugv_feedforward: bool = True) -> dict[str, Any]:
     """Fly ``scenario`` closed loop for ``duration_s`` of simulated time; return the summary dict.
 
     ``land_after_s``: request the landing after that long in tracking (None: track only).
@@ -125,6 +125,9 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
     ``ugv_driver``: optional ``callable(frame) -> (v_mps, omega_radps) | None`` called every window; a
     pair drives the simulated UGV (``Simulator.set_ugv_velocity``; mapping's navigation stack). It is called
     before the observers, and may add entries (map updates) to ``frame.extra`` for them.
+    ``ugv_feedforward``: the driver's last ``(v, omega)`` (what the UGV executes over the next window) is
+    handed to ``Mission.step`` as ``feedforward_cam`` (``controller.feedforward_from_ugv``: cam X = UGV
+    forward), so the UAV moves with the robot instead of lagging it; False = PID only.
     """
     from ..pipeline import Pipeline
     from ..sim.simulator import Simulator
@@ -165,6 +168,7 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
     index = 0
     cmd = None
     bar = None
+    ff = None  # feed-forward of the UGV's own motion (the driver's last command)
     if progress:
         from tqdm import tqdm
 
@@ -195,7 +199,7 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
                 vs = VehicleState(str(getattr(out, "mode", "unknown")), bool(getattr(quad, "armed", True)),
                                   alt, landed)
             prev_state = mission.state
-            cmd = mission.step(result, t_us, vs)
+            cmd = mission.step(result, t_us, vs, feedforward_cam=ff)
             if mission.reset_estimator:
                 mission.reset_estimator = False
                 pipe.reset()
@@ -212,6 +216,8 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
             obs.on_window(frame)
             if vw is not None:
                 sim.set_ugv_velocity(*vw)
+                if ugv_feedforward:
+                    ff = feedforward_from_ugv(*vw)
             if log is not None:
                 log.send(cmd)
             if bar is not None:

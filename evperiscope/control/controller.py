@@ -22,6 +22,18 @@ straight above the camera) and a yaw of ``T_cam_body``.
    under the yaw rotation, so each body axis also stays within the limit);
    ``|vz| <= max_vel_z_mps``; ``|yaw_rate| <= max_yaw_rate_radps``.
 
+Feed-forward of the ground robot's own motion (optional ``feedforward_cam``):
+``(v_cam_mps (3,), yaw_rate_radps)`` = the camera frame's velocity over the
+ground, expressed in the camera frame, and its yaw rate (for the UGV rig,
+``v_cam = (v, 0, 0)`` and ``yaw_rate = omega`` of the UGV's unicycle command,
+cam X = UGV forward: :func:`feedforward_from_ugv`). To hold a fixed point of
+the moving camera frame the UAV must move with it: its velocity over the
+ground, in camera axes, is ``v_cam + omega z x p_cam``, and its yaw rate is
+``omega``; that is added to the PID output (camera axes) before the rotation
+into the body frame and before the limits (so the sum is limited, never the
+parts). Without it the PIDs only react to the error the robot's motion
+creates, i.e. they lag a moving robot.
+
 A non-finite or missing pose gives a hover (all zeros, ``hover=True``) and
 leaves the PID state untouched. The output is never NaN.
 """
@@ -110,6 +122,40 @@ def rates_from_result(result) -> tuple[np.ndarray, float] | None:
     return s[6:9].copy(), float(s[11])
 
 
+FeedForward = tuple  # (v_cam_mps (3,), yaw_rate_radps)
+
+
+def feedforward_from_ugv(v_mps: float, omega_radps: float) -> tuple[np.ndarray, float]:
+    """``feedforward_cam`` of a ground robot driving a unicycle ``(v forward, omega yaw rate)``.
+
+    The rig (contracts): ``T_ugv_cam`` has an identity rotation and sits on the UGV's vertical axis,
+    so the camera moves with ``(v, 0, 0)`` in its own frame (cam X = UGV forward) and yaws at omega.
+    """
+    return np.array([float(v_mps), 0.0, 0.0]), float(omega_radps)
+
+
+def _feedforward_terms(ff, p_cam: np.ndarray) -> tuple[float, float, float, float] | None:
+    """(vx, vy, vz, yaw rate) in camera axes that keep ``p_cam`` fixed in the moving camera frame."""
+    if ff is None:
+        return None
+    try:
+        v, w = ff
+        v = np.asarray(v, dtype=float).reshape(-1)
+        w = float(w)
+    except (TypeError, ValueError):
+        from ..errors import InputError
+
+        raise InputError("feedforward_cam must be (v_cam_mps (3,), yaw_rate_radps)") from None
+    if v.shape[0] != 3:
+        from ..errors import InputError
+
+        raise InputError(f"feedforward_cam velocity must have 3 components, got {v.shape[0]}")
+    if not (np.all(np.isfinite(v)) and math.isfinite(w)):
+        return None  # a broken odometry value never reaches the command: no feed-forward this window
+    # omega z x p = (-w p_y, w p_x, 0)
+    return float(v[0] - w * p_cam[1]), float(v[1] + w * p_cam[0]), float(v[2]), w
+
+
 def cam_to_body(v_cam: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Rotate a camera-frame velocity into the (level) UAV body frame: ``Rz(-yaw) @ v_cam``."""
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
@@ -168,6 +214,7 @@ class VelocityController:
         self.pid_yaw = PID(yaw, angular=True)
         self.last_error: np.ndarray | None = None  # (ex, ey, ez, eyaw) camera frame
         self.last_v_cam: np.ndarray | None = None
+        self.last_feedforward_cam: np.ndarray | None = None  # (vx, vy, vz, yaw rate) added, camera axes
 
     @property
     def target(self) -> Target:
@@ -188,20 +235,28 @@ class VelocityController:
         self.last_error = None
         self.last_v_cam = None
 
-    def update(self, result, t_us: int, target: Target | None = None) -> VelocityCommand:
-        """One command from a WindowResult (hover when it has no valid, finite pose)."""
+    def update(self, result, t_us: int, target: Target | None = None,
+               feedforward_cam: tuple | None = None) -> VelocityCommand:
+        """One command from a WindowResult (hover when it has no valid, finite pose).
+
+        ``feedforward_cam``: optional ``(v_cam_mps (3,), yaw_rate_radps)``, the camera frame's own
+        velocity over the ground in camera axes and its yaw rate (module docstring).
+        """
         pose = pose_from_result(result)
         if pose is None:
             return VelocityCommand.hover_at(int(t_us))
-        return self.update_pose(pose[0], pose[1], t_us, target, rates_from_result(result))
+        return self.update_pose(pose[0], pose[1], t_us, target, rates_from_result(result),
+                                feedforward_cam=feedforward_cam)
 
     def update_pose(self, p_cam, yaw_rad: float, t_us: int, target: Target | None = None,
-                    rates: tuple[np.ndarray, float] | None = None) -> VelocityCommand:
+                    rates: tuple[np.ndarray, float] | None = None,
+                    feedforward_cam: tuple | None = None) -> VelocityCommand:
         """One command from a camera-frame position (m) and yaw of T_cam_body (rad).
 
         ``rates`` (camera-frame velocity, yaw rate), e.g. from the EKF, feed the
         derivative terms; without them the PIDs differentiate the measurement
-        (low-pass filtered).
+        (low-pass filtered). ``feedforward_cam`` = ``(v_cam_mps (3,), yaw_rate_radps)``
+        of the moving camera frame, added before the limits (module docstring).
         """
         tgt = target or self.target
         p = np.asarray(p_cam, dtype=float).reshape(-1)
@@ -219,13 +274,26 @@ class VelocityController:
         vz_c = self.pid_z.update(tgt.z_m, p[2], t_s, v[2])
         wz = self.pid_yaw.update(tgt.yaw_rad, yaw_rad, t_s, w)
         self.last_error = np.array([tgt.x_m - p[0], tgt.y_m - p[1], tgt.z_m - p[2], wrap_pi(tgt.yaw_rad - yaw_rad)])
-        # planar norm limit in the camera frame (rotation-invariant); tell the PIDs
-        n = math.hypot(vx_c, vy_c)
+        ff = _feedforward_terms(feedforward_cam, p)
+        fx = fy = fz = fw = 0.0
+        if ff is not None:
+            fx, fy, fz, fw = ff
+        self.last_feedforward_cam = None if ff is None else np.array(ff)
+        # planar norm limit in the camera frame (rotation-invariant) on PID + feed-forward; tell the PIDs
+        tx, ty = vx_c + fx, vy_c + fy
+        n = math.hypot(tx, ty)
         if n > self.cfg.max_vel_xy_mps:
             k = self.cfg.max_vel_xy_mps / n
-            vx_c, vy_c = vx_c * k, vy_c * k
-            self.pid_x.clamp_output(vx_c)
-            self.pid_y.clamp_output(vy_c)
+            tx, ty = tx * k, ty * k
+            self.pid_x.clamp_output(tx - fx)
+            self.pid_y.clamp_output(ty - fy)
+        vx_c, vy_c = tx, ty
+        vz_c += fz
+        if abs(vz_c) > self.cfg.max_vel_z_mps:
+            self.pid_z.clamp_output(math.copysign(self.cfg.max_vel_z_mps, vz_c) - fz)
+        wz += fw
+        if abs(wz) > self.cfg.max_yaw_rate_radps:
+            self.pid_yaw.clamp_output(math.copysign(self.cfg.max_yaw_rate_radps, wz) - fw)
         self.last_v_cam = np.array([vx_c, vy_c, vz_c])
         vb = cam_to_body(self.last_v_cam, yaw_rad)
         vx, vy, vz, wz = limit_command(vb[0], vb[1], vb[2], wz, self.cfg)

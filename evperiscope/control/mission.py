@@ -120,6 +120,7 @@ class Mission:
         self.lost = False
         self.last_command: VelocityCommand | None = None
         self._target = Target.from_config(self.cfg)
+        self._ff = None
 
     # ---------------------------------------------------------------- API
     @property
@@ -142,8 +143,17 @@ class Mission:
         """Ask for a landing; taken at the next tracking window."""
         self._land_requested = True
 
-    def step(self, result, t_us: int, vehicle_state: VehicleState | None = None) -> VelocityCommand:
+    def step(self, result, t_us: int, vehicle_state: VehicleState | None = None,
+             feedforward_cam: tuple | None = None) -> VelocityCommand:
+        """One command for the window ending at ``t_us``.
+
+        ``feedforward_cam``: optional ``(v_cam_mps (3,), yaw_rate_radps)``, the camera frame's own
+        velocity over the ground in camera axes and its yaw rate (the ground robot's motion,
+        :func:`~evperiscope.control.controller.feedforward_from_ugv`); added to the PID output in
+        tracking and landing (hovers stay zero). See :mod:`evperiscope.control.controller`.
+        """
         t_us = int(t_us)
+        self._ff = feedforward_cam
         cmd = self._step(result, t_us, vehicle_state)
         if self._pending and cmd.action == VehicleAction.NONE:
             cmd = replace(cmd, action=self._pending.pop(0))
@@ -263,7 +273,8 @@ class Mission:
                     self._pending.append(VehicleAction.OFFBOARD)
                     self._offboard_sent = True
                 self.controller.reset()
-                return self.controller.update_pose(pose[0], pose[1], t_us, self._target, rates_from_result(result))
+                return self.controller.update_pose(pose[0], pose[1], t_us, self._target, rates_from_result(result),
+                                                   feedforward_cam=self._ff)
             return hover
 
         # tracking / landing: closed loop
@@ -287,7 +298,8 @@ class Mission:
                 self._goto("landing", t_us, "landing requested")
                 st = "landing"
             else:
-                return self.controller.update_pose(pose[0], pose[1], t_us, self._target, rates_from_result(result))
+                return self.controller.update_pose(pose[0], pose[1], t_us, self._target, rates_from_result(result),
+                                                   feedforward_cam=self._ff)
 
         # landing
         dt_s = (t_us - self._t_state_us) * 1e-6
@@ -310,4 +322,5 @@ class Mission:
                 return VelocityCommand.hover_at(t_us, VehicleAction.LAND)
         else:
             self._hold_since_us = None
-        return self.controller.update_pose(p, pose[1], t_us, self._target, rates_from_result(result))
+        return self.controller.update_pose(p, pose[1], t_us, self._target, rates_from_result(result),
+                                           feedforward_cam=self._ff)
