@@ -355,7 +355,7 @@ class Pipeline:
                         d = np.linalg.norm(ordered[:, None] - ordered[None], axis=2)
                         gate = 0.75 * float(np.min(d[np.triu_indices(k, 1)]))
                         rc = rim_circles(seg.points, seg.roi, seg.x0, seg.y0, ordered, gate, pc.rim_tolerance_px,
-                                         pc.rim_tolerance_frac)
+                                         pc.rim_tolerance_frac, aspect=self.K[0, 0] / self.K[1, 1])
                         pts0 = np.where(np.isfinite(rc.centers), rc.centers, ordered)
                     T0, why = first_pose(pts0, self.B, self.K, ec.max_tilt_deg, ec.min_altitude_m,
                                          ec.max_altitude_m)
@@ -510,7 +510,7 @@ class Pipeline:
         if z > 0.05:
             r_gate = max(radius, RADIUS_DISCS * self.K[0, 0] * self.config.geometry.prop_radius_m / z + 3.0)
         rc = rim_circles(seg.points, seg.roi, seg.x0, seg.y0, ordered, r_gate, pc.rim_tolerance_px,
-                         pc.rim_tolerance_frac)
+                         pc.rim_tolerance_frac, aspect=self.K[0, 0] / self.K[1, 1])
         ok = np.isfinite(rc.centers[sel, 0])
         return rc.centers, sel[ok]
 

@@ -191,8 +191,11 @@ def _kasa(xs, ys, sel, ox, oy):
 
 
 @njit(cache=True, nogil=True)
-def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, out_c, out_r, out_n, out_rms):
-    """Per cluster: circle through the outer boundary of its mask pixels (see :func:`rim_circles`)."""
+def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c, out_r, out_n, out_rms):
+    """Per cluster: circle through the outer boundary of its mask pixels (see :func:`rim_circles`).
+
+    Rows are scaled by ``sv`` (fx / fy) first, so the fit runs on square pixels.
+    """
     n = pts.shape[0]
     k = cent.shape[0]
     h, w = roi.shape
@@ -209,12 +212,12 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, out_c, ou
             if roi[v, u - 1] != 0 and roi[v, u + 1] != 0 and roi[v - 1, u] != 0 and roi[v + 1, u] != 0:
                 continue
         px = np.float64(pts[i, 0])
-        py = np.float64(pts[i, 1])
+        py = np.float64(pts[i, 1]) * sv
         best = 1e300
         bc = -1
         for c in range(k):
             dx = px - cent[c, 0]
-            dy = py - cent[c, 1]
+            dy = py - cent[c, 1] * sv
             d = dx * dx + dy * dy
             if d < best:
                 best = d
@@ -236,7 +239,7 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, out_c, ou
         out_n[c] = 0
         out_rms[c] = np.nan
         ox = cent[c, 0]
-        oy = cent[c, 1]
+        oy = cent[c, 1] * sv
         if not (ox == ox and oy == oy):
             continue
         # the outer envelope: in each angular bin around the centroid, the farthest boundary pixel
@@ -327,7 +330,7 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, out_c, ou
                 e = np.sqrt((bx[i] - cx) ** 2 + (by[i] - cy) ** 2) - r
                 ss += e * e
         out_c[c, 0] = cx
-        out_c[c, 1] = cy
+        out_c[c, 1] = cy / sv
         out_r[c] = r
         out_n[c] = used
         out_rms[c] = np.sqrt(ss / max(used, 1))
@@ -344,7 +347,8 @@ class RimCircles:
 
 
 def rim_circles(points: np.ndarray, roi: np.ndarray, x0: int, y0: int, centroids: np.ndarray,
-                radius_px: float, tau_px: float = 1.0, tau_frac: float = 0.05, n_bins: int = 48) -> RimCircles:
+                radius_px: float, tau_px: float = 1.0, tau_frac: float = 0.05, n_bins: int = 48,
+                aspect: float = 1.0) -> RimCircles:
     """Centre and radius of each spinning disc from the outer rim of its mask blob.
 
     The UAV's arms and body hide the inner part of each disc (seen from below),
@@ -358,6 +362,11 @@ def rim_circles(points: np.ndarray, roi: np.ndarray, x0: int, y0: int, centroids
     edge of the body's shadow cannot outvote the rim; the winner is refined by
     an algebraic (Kasa) fit to every boundary pixel within that tolerance.
     Bounded work: O(points + k * n_bins^2), about 30 us for four 20 px discs. Rows are nan where a fit failed.
+
+    ``aspect`` = fx / fy of the (rectified) camera: rows are scaled by it before the fit, so a level
+    disc's rim is a circle even when the pixels are not square (a rectification with alpha 0 often
+    stretches one axis by several percent; a circle fitted to the visible arc of such an ellipse moves
+    its centre by pixels when the body hides part of the disc). Radii are in column pixels.
     """
     k = int(centroids.shape[0])
     c = np.full((k, 2), np.nan)
@@ -368,7 +377,7 @@ def rim_circles(points: np.ndarray, roi: np.ndarray, x0: int, y0: int, centroids
         return RimCircles(c, r, nr, rms)
     _rim_fit(np.ascontiguousarray(points), np.ascontiguousarray(roi), int(x0), int(y0),
              np.ascontiguousarray(centroids, dtype=np.float64), float(radius_px), float(tau_px),
-             float(tau_frac), int(n_bins), c, r, nr, rms)
+             float(tau_frac), int(n_bins), float(aspect), c, r, nr, rms)
     return RimCircles(c, r, nr, rms)
 
 
