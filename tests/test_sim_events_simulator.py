@@ -187,3 +187,36 @@ def test_cli_list_and_unknown_scenario():
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 1
     assert len(r.stderr.strip().splitlines()) == 1 and "hover-2m" in r.stderr
+
+
+def test_render_events_off_keeps_the_flight_and_restarts_cleanly():
+    from evperiscope.sim.simulator import Simulator
+
+    ref = Simulator.from_scenario("hover-2m", seed=5, duration_s=1.0)
+    sim = Simulator.from_scenario("hover-2m", seed=5, duration_s=1.0)
+    full = Simulator.from_scenario("hover-2m", seed=5, duration_s=1.0)
+    full.full_scan = True
+    assert sim.render_events
+    counts_ref, counts = [], []
+    for k in range(50):
+        if k == 10:
+            sim.set_render_events(False)
+            full.set_render_events(False)
+        if k == 30:
+            sim.set_render_events(True)
+            full.set_render_events(True)
+        o_ref, o, o_full = ref.step(), sim.step(), full.step()
+        # flight, truth and the UAV's own sensors do not depend on rendering
+        assert np.array_equal(o.T_cam_body, o_ref.T_cam_body) and np.array_equal(o.rotor_rpm, o_ref.rotor_rpm)
+        assert (o.vio is None) == (o_ref.vio is None)
+        if 10 <= k < 30:
+            assert o.events.shape[0] == 0 and not sim.render_events
+        else:
+            assert o.events.shape[0] > 0
+            counts_ref.append(o_ref.events.shape[0])
+            counts.append(o.events.shape[0])
+            if k >= 30:  # the restarted sensor: sparse scan still equals the full scan, no burst
+                assert np.array_equal(o.events, o_full.events)
+    assert np.array_equal(np.array(counts[:10]), np.array(counts_ref[:10]))
+    assert max(counts[10:]) < 2.0 * np.median(counts_ref)
+    assert np.median(counts[10:]) > 0.5 * np.median(counts_ref)

@@ -152,6 +152,17 @@ class EventSensor:
         self.l_ref[:] = (S.ravel() + self._ref_offset + self.leak_per_us * t_rel_us).astype(np.float32)
         self.initialized = True
 
+    def restart(self) -> None:
+        """Forget the pixel references and the sparse-scan queue: the next window re-initialises
+        the sensor from the scene (like the first one). Thresholds, noise streams and the clock go on."""
+        self.initialized = False
+        self._key_k = None
+        self._q_p = None
+        if getattr(self, "_hot_list", None):
+            self._is_hot[np.concatenate(self._hot_list)] = False
+        self._hot_list = []
+        self._prev_regions = []
+
     # ------------------------------------------------------------ readout
     def plan(self, a_rel: float, b_rel: float, regions: list | None = None, sky_key: tuple | None = None,
              full_scan: bool = False) -> np.ndarray | None:

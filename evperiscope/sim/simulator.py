@@ -210,6 +210,7 @@ class Simulator:
         self.full_scan = False
         """Scan every pixel every window (reference for the sparse scan; slower, same events)."""
         self._pwm_phase = rng.uniform(0, 1e6 / max(self.prop_params.led_pwm_hz, 1.0), 8)
+        self._render_events = True
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -276,9 +277,35 @@ class Simulator:
     def done(self) -> bool:
         return self.k >= self.n_windows
 
+    # ------------------------------------------------------------------ event rendering on / off
+    @property
+    def render_events(self) -> bool:
+        """Whether :meth:`step` renders events (see :meth:`set_render_events`)."""
+        return self._render_events
+
+    def set_render_events(self, enabled: bool) -> None:
+        """Turn event rendering off (or back on) from the next :meth:`step`.
+
+        Off, a step only flies the vehicles and samples the VIO / GPS / depth /
+        UGV sensors; ``out.events`` is empty and the scene, blades and event
+        sensor cost nothing (a closed loop that no longer needs events, e.g.
+        after the land command, runs many times faster). The flight, the truth
+        poses and the other sensors are exactly those of a rendering run with the
+        same seed. Turned back on, the event sensor restarts like at t = 0 (pixel
+        references reset to the scene at that window, no burst of stale events);
+        the events from then on differ from those of a run that never stopped.
+        """
+        enabled = bool(enabled)
+        if enabled and not self._render_events:
+            self.sensor.restart()  # re-initialised from the scene on the next rendered window
+        self._render_events = enabled
+
     # ------------------------------------------------------------------ step
     def step(self, cmd: VelocityCommand | None = None) -> StepOutput:
-        """Advance one 5 ms window. ``cmd`` (body frame) overrides the scripted pilot."""
+        """Advance one 5 ms window. ``cmd`` (body frame) overrides the scripted pilot.
+
+        ``out.events`` is empty while event rendering is off (:meth:`set_render_events`).
+        """
         sens = self.sensor
         t0 = self.t_us
         t1 = t0 + self.window_us
@@ -318,6 +345,38 @@ class Simulator:
         T_cam_world = invert_T(T_world_cam)
         T_world_body = quad.T_world_body
         T_cam_body = T_cam_world @ T_world_body
+        if self._render_events:
+            ev = self._render(t0, a, b, ticks, T_cam_world, T_cam_body, ang0, rpm0, i_state, t1_s)
+        else:
+            ev = empty_events(0)
+            self._last_tick = b
+        # ---------------------------------------------------------- UAV sensors
+        vio = gps = depth = None
+        if self.vio is not None:
+            vio = self.vio.sample(t1_s, T_world_body, quad.v_world, quad.omega_body, t_us=t1)
+        if self.gps is not None:
+            gps = self.gps.sample(t1_s, T_world_body, quad.v_world, t_us=t1)
+        if self.depth_sensor is not None and t1 >= self._next_depth_us:
+            img, T_wc = self.depth_sensor.render(self.world, T_world_body)
+            depth = DepthSample(t1, img, self.depth_sensor.cam, T_wc)
+            self._next_depth_us += int(1e6 / 30.0)
+        ugv_image = None
+        if self.ugv_camera is not None and t1 >= self._next_ugv_cam_us:
+            d, T_wc = self.ugv_camera.render(self.world, T_world_ugv)
+            gray = np.where(np.isfinite(d), np.clip(255.0 * (1.0 - d / self.ugv_camera.max_range_m), 0, 255), 230.0)
+            ugv_image = DepthSample(t1, gray.astype(np.uint8), self.ugv_camera.cam, T_wc)
+            self._next_ugv_cam_us += 100_000
+        self.t_us = t1
+        self.k += 1
+        return StepOutput(t0, t1, ev, T_cam_body, T_world_body, T_world_ugv, vio, depth, gps, quad.mode,
+                          self.done, cmd, quad.v_world, quad.omega_body, quad.rotor_rpm,
+                          None if self.intruder is None else self.intruder.T_world_body, ugv_image)
+
+    def _render(self, t0: int, a: float, b: float, ticks: np.ndarray, T_cam_world: np.ndarray,
+                T_cam_body: np.ndarray, ang0, rpm0, i_state, t1_s: float) -> np.ndarray:
+        """Events of the window: scene at ``b``, blade intervals in ``(a, b]``, sensor readout."""
+        sens = self.sensor
+        t1 = t0 + self.window_us
         regions: list = []
         L = self.lighting
         W = self.camera.width
@@ -379,27 +438,7 @@ class Simulator:
         ev = sens.readout(t0, t1, S0, S1, a, b, ticks, prop, scan) if ticks.size else empty_events(0)
         self._S0, self._S1 = S1, S0
         self._last_tick = b
-        # ---------------------------------------------------------- UAV sensors
-        vio = gps = depth = None
-        if self.vio is not None:
-            vio = self.vio.sample(t1_s, T_world_body, quad.v_world, quad.omega_body, t_us=t1)
-        if self.gps is not None:
-            gps = self.gps.sample(t1_s, T_world_body, quad.v_world, t_us=t1)
-        if self.depth_sensor is not None and t1 >= self._next_depth_us:
-            img, T_wc = self.depth_sensor.render(self.world, T_world_body)
-            depth = DepthSample(t1, img, self.depth_sensor.cam, T_wc)
-            self._next_depth_us += int(1e6 / 30.0)
-        ugv_image = None
-        if self.ugv_camera is not None and t1 >= self._next_ugv_cam_us:
-            d, T_wc = self.ugv_camera.render(self.world, T_world_ugv)
-            gray = np.where(np.isfinite(d), np.clip(255.0 * (1.0 - d / self.ugv_camera.max_range_m), 0, 255), 230.0)
-            ugv_image = DepthSample(t1, gray.astype(np.uint8), self.ugv_camera.cam, T_wc)
-            self._next_ugv_cam_us += 100_000
-        self.t_us = t1
-        self.k += 1
-        return StepOutput(t0, t1, ev, T_cam_body, T_world_body, T_world_ugv, vio, depth, gps, quad.mode,
-                          self.done, cmd, quad.v_world, quad.omega_body, quad.rotor_rpm,
-                          None if self.intruder is None else self.intruder.T_world_body, ugv_image)
+        return ev
 
     def _occluders(self, t_s: float, T_cam_body: np.ndarray) -> list[DiscOccluder]:
         scn = self.scenario
