@@ -432,8 +432,8 @@ def test_seek_skips_early_messages_only_when_log_times_follow_events(tmp_path, m
             log_ns = int(pk["t"][0]) * 1000 if log_follows_events else 5_000_000_000 + i
             w.write_raw("/dvs/events", "dv_ros2_msgs/msg/EventArray", data, log_ns)
     calls = []
-    real = cdr._decode_event_array
-    monkeypatch.setattr(cdr, "_decode_event_array", lambda *a: calls.append(1) or real(*a))
+    real = cdr.decode_event_array_clipped
+    monkeypatch.setattr(cdr, "decode_event_array_clipped", lambda *a: calls.append(1) or real(*a))
     a = T0 + 2_500_000
     with McapEventSource(p) as src:
         got = np.concatenate(list(src.chunks(a, None)))

@@ -171,6 +171,91 @@ def _decode_kernel(raw, start, n, out):  # pragma: no cover - compiled
         out[k]["p"] = 1 if raw[so + 8] != 0 else 0
 
 
+# EVENT_DTYPE is packed little-endian x u2 @0, y u2 @2, t i8 @4, p i1 @12: the clipping kernel writes its bytes
+_PACKED = (EVENT_DTYPE.itemsize == 13 and np.little_endian
+           and [EVENT_DTYPE.fields[k][1] for k in ("x", "y", "t", "p")] == [0, 2, 4, 12])
+_NO_LIMIT = 1 << 16  # width / height that clip nothing (uint16 pixels)
+
+
+@njit(cache=True, nogil=True)
+def _decode_clip_kernel(raw, start, n, out, pos, width, height):  # pragma: no cover - compiled
+    """Decode ``n`` events at ``raw[start:]`` into the packed EVENT_DTYPE bytes ``out`` from event ``pos`` on.
+
+    Events outside ``width x height`` are skipped. Returns (written, outside, sorted, first t, last t) of
+    the written events (sorted: their times never decrease).
+    """
+    w = 0
+    oob = 0
+    in_order = True
+    first = np.int64(0)
+    last = np.int64(0)
+    for k in range(n):
+        if k == 0:
+            o = start
+            so = o + 4
+        else:
+            o = start + _FIRST_SIZE + _STRIDE * (k - 1)
+            so = o + 6
+        x = np.uint32(raw[o]) | (np.uint32(raw[o + 1]) << 8)
+        y = np.uint32(raw[o + 2]) | (np.uint32(raw[o + 3]) << 8)
+        if x >= width or y >= height:
+            oob += 1
+            continue
+        sec = np.int64(np.int32(np.uint32(raw[so]) | (np.uint32(raw[so + 1]) << 8) | (np.uint32(raw[so + 2]) << 16)
+                                | (np.uint32(raw[so + 3]) << 24)))
+        ns = np.int64(np.uint32(raw[so + 4]) | (np.uint32(raw[so + 5]) << 8) | (np.uint32(raw[so + 6]) << 16)
+                      | (np.uint32(raw[so + 7]) << 24))
+        t = sec * 1000000 + ns // 1000
+        if w == 0:
+            first = t
+        elif t < last:
+            in_order = False
+        last = t
+        d = (pos + w) * 13
+        out[d] = raw[o]
+        out[d + 1] = raw[o + 1]
+        out[d + 2] = raw[o + 2]
+        out[d + 3] = raw[o + 3]
+        for b in range(8):
+            out[d + 4 + b] = np.uint8((t >> (8 * b)) & 0xFF)
+        out[d + 12] = 1 if raw[so + 8] != 0 else 0
+        w += 1
+    return w, oob, in_order, first, last
+
+
+def decode_event_array_clipped(buf, layout, out: np.ndarray, pos: int, width: int | None, height: int | None,
+                               out_bytes: np.ndarray | None = None) -> tuple[int, int, bool, int, int]:
+    """Decode an EventArray (``layout`` from :func:`_event_array_layout`) into ``out[pos:]``, dropping
+    events outside ``width x height`` (None: keep all) in the same compiled pass.
+
+    Returns ``(written, outside, sorted, first_t, last_t)``: events written, events dropped, whether the
+    written times never decrease, and the first / last written time (0 when none). ``out`` must hold
+    ``pos + layout[4]`` events; ``out_bytes`` is ``out.view(np.uint8)`` (pass it to save the view).
+    Same events as :func:`decode_event_array` followed by :func:`evperiscope.events.clip_to_sensor`.
+    """
+    n, start = layout[4], layout[5]
+    if out.dtype != EVENT_DTYPE or out.shape[0] < pos + n:
+        raise ValueError("out must be an EVENT_DTYPE array large enough for the message")
+    if n == 0:
+        return 0, 0, True, 0, 0
+    w_lim = _NO_LIMIT if not width else int(width)
+    h_lim = _NO_LIMIT if not height else int(height)
+    if not _PACKED:  # pragma: no cover - an EVENT_DTYPE with another layout / a big-endian host
+        ev = _decode_event_array(buf, layout, None)[0]
+        keep = (ev["x"] < w_lim) & (ev["y"] < h_lim)
+        ev = ev[keep]
+        m = ev.shape[0]
+        out[pos:pos + m] = ev
+        t = ev["t"]
+        return (m, n - m, bool(m < 2 or np.all(t[1:] >= t[:-1])), int(t[0]) if m else 0,
+                int(t[-1]) if m else 0)
+    if out_bytes is None:
+        out_bytes = out.view(np.uint8)
+    w, oob, ordered, first, last = _decode_clip_kernel(np.frombuffer(buf, dtype=np.uint8), start, n, out_bytes,
+                                                       pos, w_lim, h_lim)
+    return int(w), int(oob), bool(ordered), int(first), int(last)
+
+
 def _decode_event_array(buf, layout, out, engine: str = "numba"):
     stamp_ns, slen, height, width, n, start = layout
     header = Header(stamp_ns, bytes(buf[16:16 + max(slen - 1, 0)]).decode("utf-8", errors="replace"))
@@ -313,5 +398,6 @@ def encode_event_packet(payload, width: int, height: int, encoding: str, time_ba
     return bytes(out)
 
 
-__all__ = ["Header", "EventPacketMsg", "parse_header", "decode_event_array", "event_array_count", "encode_event_array",
+__all__ = ["Header", "EventPacketMsg", "parse_header", "decode_event_array", "decode_event_array_clipped",
+           "event_array_count", "encode_event_array",
            "event_array_times_range", "parse_event_packet", "encode_event_packet", "EVENT_DTYPE"]

@@ -43,6 +43,7 @@ import numpy as np
 from ..errors import DataWarning, InputError
 from ..events import EVENT_DTYPE, StreamStats, clip_to_sensor, concat, empty_events, reorder
 from . import cdr
+from ._stream import prefetch, reorder_flagged
 from .base import EventSource, SourceInfo, TopicInfo
 from .ros2_msgs import (EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type, schema_text,
                         typestore)
@@ -433,6 +434,11 @@ class Bag:
         self.close()
 
 
+def _file_identity(path: Path) -> tuple:
+    st = path.stat()
+    return str(path), st.st_size, st.st_mtime_ns
+
+
 def list_topics(path: str | Path) -> list[TopicInfo]:
     """Topics of a bag with message type and message count."""
     with Bag(path) as bag:
@@ -492,8 +498,12 @@ class _Ros2EventSource(EventSource):
     format = "ros2"
 
     def __init__(self, path, topic=None, strict=False, chunk_events=1_000_000, reorder_buffer_us=10_000,
-                 batch_events: int | None = None) -> None:
+                 batch_events: int | None = None, prefetch: bool = True) -> None:
         super().__init__(path, topic, strict, chunk_events, reorder_buffer_us)
+        # EventArray topics of MCAP files are read and decoded in a background thread, a few batches ahead
+        # (zstd and the compiled decoder release the GIL: reading overlaps with the consumer's work)
+        self.prefetch = bool(prefetch)
+        self._info_cache: tuple | None = None  # (file identity, SourceInfo) of the last info() scan
         # decoded messages are gathered into batches of this many events before the reorder buffer
         # (disorder inside one batch is always repaired; across batches within reorder_buffer_us)
         self.batch_events = int(batch_events) if batch_events else max(1, min(200_000, self.chunk_events))
@@ -565,27 +575,86 @@ class _Ros2EventSource(EventSource):
         return self.bag
 
     # ------------------------------------------------------------ streaming
-    def _decoded_batches(self, stop_after_us: int | None, dec: _EventDecoder,
-                         start_ns: int | None = None) -> Iterator[np.ndarray]:
-        """Decoded, sensor-clipped events in batches of about ``batch_events`` (file order)."""
+    def _array_batches(self, stop_after_us: int | None = None,
+                       start_ns: int | None = None) -> Iterator[tuple[np.ndarray, bool, int]]:
+        """EventArray topics: ``(events, sorted, n_outside)`` batches of about ``batch_events`` (file order).
+
+        Each message is decoded and clipped to the sensor in one compiled pass
+        straight into the batch (:func:`cdr.decode_event_array_clipped`);
+        ``sorted`` says the batch's times never decrease (then the reorder
+        buffer passes it on without copying), ``n_outside`` counts the events
+        dropped outside the sensor. Every batch is a fresh array.
+        """
         bag = self._require_open()
         cap = self.batch_events
-        buf = empty_events(cap)  # EventArray messages decode straight into this batch buffer
-        fill = 0
-        pending: list[np.ndarray] = []  # EventPacket payloads (the codecs allocate their own arrays)
+        width, height = self.width, self.height
+        decode = cdr.decode_event_array_clipped
+        layout_of = cdr._event_array_layout
+        buf = empty_events(cap)
+        raw = buf.view(np.uint8)
+        fill = oob = 0
+        ordered = True
+        first = last = 0
+        for _, msgtype, _, data in bag.messages({self.topic}, start_ns=start_ns):
+            if msgtype != self.msgtype:
+                raise InputError(f"topic {self.topic} changes message type to {msgtype!r}")
+            layout = layout_of(data)
+            n = layout[4]
+            if n == 0:
+                continue
+            if fill + n > buf.shape[0]:
+                if fill or oob:
+                    yield buf[:fill], ordered, oob
+                    if fill and stop_after_us is not None and \
+                            (first if ordered else int(buf["t"][:fill].min())) >= stop_after_us:
+                        return
+                buf = empty_events(max(cap, n))
+                raw = buf.view(np.uint8)
+                fill = oob = 0
+                ordered = True
+            w, o, srt, f, l_ = decode(data, layout, buf, fill, width, height, raw)
+            oob += o
+            if w:
+                if fill == 0:
+                    first = f
+                elif f < last:
+                    ordered = False
+                ordered = ordered and srt
+                last = l_
+                fill += w
+            if fill >= cap:
+                yield buf[:fill], ordered, oob
+                if stop_after_us is not None and (first if ordered else int(buf["t"][:fill].min())) >= stop_after_us:
+                    return
+                buf = empty_events(cap)
+                raw = buf.view(np.uint8)
+                fill = oob = 0
+                ordered = True
+        if fill or oob:
+            yield buf[:fill], ordered, oob
+
+    def _threaded(self) -> bool:
+        return self.prefetch and all(isinstance(f, _McapFile) for f in self._require_open().files)
+
+    def _counted(self, batches) -> Iterator[tuple[np.ndarray, bool]]:
+        for batch, ordered, oob in batches:
+            self.stats.out_of_bounds += oob
+            if batch.shape[0]:
+                yield batch, ordered
+
+    def _decoded_batches(self, stop_after_us: int | None, dec: _EventDecoder,
+                         start_ns: int | None = None) -> Iterator[np.ndarray]:
+        """EventPacket topics: decoded, sensor-clipped events in batches of about ``batch_events`` (file order)."""
+        bag = self._require_open()
+        cap = self.batch_events
+        pending: list[np.ndarray] = []  # the codecs allocate their own arrays
         n_pending = 0
         oob_before = 0
-        arrays = self.msgtype in EVENT_ARRAY_TYPES
 
         def flush() -> np.ndarray | None:
-            nonlocal fill, pending, n_pending, buf
-            if arrays:
-                batch, n = buf[:fill], fill
-                buf = empty_events(cap)
-                fill = 0
-            else:
-                batch, n = concat(pending), n_pending
-                pending, n_pending = [], 0
+            nonlocal pending, n_pending
+            batch, n = concat(pending), n_pending
+            pending, n_pending = [], 0
             if n == 0:
                 return None
             if self.width and self.height:
@@ -595,33 +664,15 @@ class _Ros2EventSource(EventSource):
         for _, msgtype, _, data in bag.messages({self.topic}, start_ns=start_ns):
             if msgtype != self.msgtype:
                 raise InputError(f"topic {self.topic} changes message type to {msgtype!r}")
-            if arrays:
-                layout = cdr._event_array_layout(data)
-                n = layout[4]
-                if n == 0:
-                    continue
-                if fill + n > cap:
-                    batch = flush()
-                    if batch is not None:
-                        yield batch
-                        if stop_after_us is not None and int(batch["t"].min()) >= stop_after_us:
-                            return
-                    if n > cap:
-                        buf = empty_events(n)
-                cdr._decode_event_array(data, layout, buf[fill:])
-                fill += n
-                full = fill >= cap
-            else:
-                ev = dec.decode(data)
-                self.stats.out_of_bounds += dec.out_of_bounds - oob_before
-                oob_before = dec.out_of_bounds
-                self.n_triggers = dec.n_triggers
-                if ev.shape[0] == 0:
-                    continue
-                pending.append(ev)
-                n_pending += ev.shape[0]
-                full = n_pending >= cap
-            if full:
+            ev = dec.decode(data)
+            self.stats.out_of_bounds += dec.out_of_bounds - oob_before
+            oob_before = dec.out_of_bounds
+            self.n_triggers = dec.n_triggers
+            if ev.shape[0] == 0:
+                continue
+            pending.append(ev)
+            n_pending += ev.shape[0]
+            if n_pending >= cap:
                 batch = flush()
                 if batch is not None:
                     yield batch
@@ -642,7 +693,22 @@ class _Ros2EventSource(EventSource):
         start_ns = None
         if t_start_us is not None and self._seekable:
             start_ns = (int(t_start_us) - self.seek_margin_us) * 1000
-        ordered = reorder(self._decoded_batches(stop, dec, start_ns), self.reorder_buffer_us, self.stats)
+        if self.msgtype in EVENT_ARRAY_TYPES:
+            def make(stop=stop, start_ns=start_ns):
+                return self._array_batches(stop, start_ns)
+            batches = prefetch(make) if self._threaded() else make()
+            ordered = reorder_flagged(self._counted(batches), self.reorder_buffer_us, self.stats)
+        else:
+            batches = self._decoded_batches(stop, dec, start_ns)
+            ordered = reorder(batches, self.reorder_buffer_us, self.stats)
+        try:
+            yield from self._cut(ordered, t_start_us, t_end_us)
+        finally:
+            ordered.close()
+            batches.close()  # stops the reader thread when the consumer stops early
+        self._finish()
+
+    def _cut(self, ordered, t_start_us: int | None, t_end_us: int | None) -> Iterator[np.ndarray]:
         out: list[np.ndarray] = []
         for c in ordered:
             if t_start_us is not None and c["t"][0] < t_start_us:
@@ -660,7 +726,6 @@ class _Ros2EventSource(EventSource):
         for c in out:
             for k in range(0, c.shape[0], self.chunk_events):
                 yield c[k:k + self.chunk_events]
-        self._finish()
 
     def _finish(self) -> None:
         self.stats.warn(self.path.name)
@@ -675,18 +740,27 @@ class _Ros2EventSource(EventSource):
         """Scan the event topic: counts (ON / OFF / triggers), time range, sensor size, topics."""
         from ._stream import progress
 
-        self._require_open()
-        n = n_on = 0
-        t0 = t1 = None
+        bag = self._require_open()
+        key = (tuple(_file_identity(f.path) for f in bag.files), self.topic, self.reorder_buffer_us,
+               self.batch_events, self.width, self.height, self.strict)
+        if self._info_cache is not None and self._info_cache[0] == key:
+            return self._info_cache[1]  # the same files, unchanged since the last scan
         with warnings.catch_warnings(record=True) as caught, \
                 progress(None, self.path.name, unit="ev", enabled=progress_bar) as bar:
             warnings.simplefilter("always", DataWarning)
-            for c in self.chunks():
-                bar.update(c.shape[0])
-                n += c.shape[0]
-                n_on += int(np.count_nonzero(c["p"] > 0))
-                t0 = int(c["t"][0]) if t0 is None else t0
-                t1 = int(c["t"][-1])
+            scan = self._scan_sorted(bar) if self.msgtype in EVENT_ARRAY_TYPES else None
+            if scan is None:  # an EventPacket topic, or a stream out of time order: the reorder buffer decides
+                n = n_on = 0
+                t0 = t1 = None
+                bar.reset()
+                for c in self.chunks():
+                    bar.update(c.shape[0])
+                    n += c.shape[0]
+                    n_on += int(np.count_nonzero(c["p"] > 0))
+                    t0 = int(c["t"][0]) if t0 is None else t0
+                    t1 = int(c["t"][-1])
+            else:
+                n, n_on, t0, t1 = scan
         dec = self.decoder
         bag = self.bag
         ev_topic = next(t for t in self.topics if t.name == self.topic)
@@ -697,12 +771,46 @@ class _Ros2EventSource(EventSource):
         cut = bag.truncation()
         if cut:
             extra["truncated"] = cut
-        return SourceInfo(path=str(self.path), format=self.format, width=self.width, height=self.height,
+        info = SourceInfo(path=str(self.path), format=self.format, width=self.width, height=self.height,
                           t_start_us=t0, t_end_us=None if t1 is None else t1 + 1, n_events=n, n_on=n_on,
                           n_off=n - n_on, n_triggers=self.n_triggers, event_topic=self.topic,
                           encoding=dec.encoding if self.msgtype == EVENT_PACKET_TYPE else self.msgtype,
                           topics=[TopicInfo(t.name, t.msgtype, t.count) for t in self.topics], extra=extra,
                           warnings=[str(w.message) for w in caught if issubclass(w.category, DataWarning)])
+        self._info_cache = (key, info)
+        return info
+
+    def _scan_sorted(self, bar) -> tuple[int, int, int | None, int | None] | None:
+        """``(n, n_on, first t, last t)`` of an EventArray topic in one pass without the reorder buffer.
+
+        Exact when the stream is in time order (then the reorder buffer changes
+        nothing); None as soon as a batch is out of order (the caller scans
+        through :meth:`chunks` instead).
+        """
+        self.stats = StreamStats()
+        self.n_triggers = 0
+        self.decoder = _EventDecoder(self.msgtype)
+        n = n_on = 0
+        t0 = t1 = None
+        batches = prefetch(self._array_batches) if self._threaded() else self._array_batches()
+        try:
+            for batch, ordered, oob in batches:
+                self.stats.out_of_bounds += oob
+                m = batch.shape[0]
+                if m == 0:
+                    continue
+                t = batch["t"]
+                if not ordered or (t1 is not None and int(t[0]) < t1):
+                    return None
+                n += m
+                n_on += int(np.count_nonzero(batch["p"]))
+                t0 = int(t[0]) if t0 is None else t0
+                t1 = int(t[-1])
+                bar.update(m)
+        finally:
+            batches.close()
+        self._finish()
+        return n, n_on, t0, t1
 
     def camera_info(self):
         """The bag's own event-camera calibration (``sensor_msgs/CameraInfo``), or None."""
