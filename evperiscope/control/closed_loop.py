@@ -115,7 +115,8 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
         land_after_s: float | None = None, settle_s: float = 3.0, stop_after_touchdown_s: float | None = 1.0,
         score_s: float | None = None, start_on_pad: bool = False, control=None, progress: bool = False,
         sim_kwargs: dict[str, Any] | None = None, mavlink_port: int | None = None,
-        ugv_driver=None, ugv_feedforward: bool = True) -> dict[str, Any]:
+        ugv_driver=None, ugv_feedforward: bool = True, render_after_land: bool = True,
+        render_takeoff: bool = True) -> dict[str, Any]:
     """Fly ``scenario`` closed loop for ``duration_s`` of simulated time; return the summary dict.
 
     ``land_after_s``: request the landing after that long in tracking (None: track only).
@@ -128,6 +129,14 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
     ``ugv_feedforward``: the driver's last ``(v, omega)`` (what the UGV executes over the next window) is
     handed to ``Mission.step`` as ``feedforward_cam`` (``controller.feedforward_from_ugv``: cam X = UGV
     forward), so the UAV moves with the robot instead of lagging it; False = PID only.
+    ``render_after_land=False``: once the mission has commanded PX4's land mode, the simulator only
+    flies (``Simulator.set_render_events(False)``: no events, the pipeline sees empty windows): PX4
+    lands on its own, so the touchdown is the same, and the most expensive windows (the UAV closest to
+    the camera) are not rendered. ``render_takeoff=False``: no events either while PX4 climbs on its own
+    (idle / takeoff: the mission steers nothing then); rendering starts when the mission enters
+    acquiring, with a freshly started event sensor (the pipeline acquires from cold at the takeoff
+    altitude). Both are what ``evperiscope eval control``'s landing runs use; a simulator without
+    ``set_render_events`` renders every window.
     """
     from ..pipeline import Pipeline
     from ..sim.simulator import Simulator
@@ -148,6 +157,11 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
                                          on_log=obs.on_log)
         obs.on_log(int(sim.t_us), "info", f"mavlink: connected over {link.url}")
     simlink = SimLink(sim)
+    can_skip = callable(getattr(sim, "set_render_events", None))
+    rendering = True
+    if not render_takeoff and can_skip:
+        sim.set_render_events(False)
+        rendering = False
     quad = _quad_of(sim)
     _px4_setpoint_semantics(quad, cfg.control.takeoff_altitude_m)
     st = _Stats(settle_s, score_s)
@@ -232,6 +246,12 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
                     and t_us - st.t_tracking_us >= st.score_end_us:
                 break
             # the command goes to the vehicle for the next window
+            if can_skip:
+                want = (render_takeoff or mission.state not in ("idle", "takeoff")) \
+                    and (render_after_land or st.t_land_cmd_us is None)
+                if want != rendering:
+                    sim.set_render_events(want)
+                    rendering = want
             if vehicle is not None:
                 link.send(cmd)
                 vehicle.poll(timeout_s=0.05, until_stamp_ms=link.last_stamp_ms())

@@ -23,11 +23,23 @@ Protocol (issue 5):
    and the worst hover latency after a track loss (target <= 1 window).
 
 ``--quick`` runs 10 landings and 20 s of tracking at one wind speed.
+
+Running it (each landing run costs ~25-60 s of wall time here, a tracking run
+~1-3 min): ``--jobs N`` flies runs in N worker processes; ``--results
+FILE.jsonl`` appends one JSON line per finished run (its protocol, seed and
+numbers), and ``--resume`` skips the runs of the same protocol already in
+that file and reports over all of them (an interrupted or split run is
+continued / merged). Progress (run k/N, result, ETA) goes to stderr. Event
+rendering stops at PX4's land command (``fly(render_after_land=False)``: the
+vehicle lands on its own, only the dynamics decide the touchdown);
+``--skip-takeoff-render`` also leaves PX4's own climb unrendered (the pipeline
+then acquires from cold at the takeoff altitude).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -60,27 +72,142 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--landing-gains", default="wind", metavar="PRESET", help="gain preset of the landing runs")
     p.add_argument("--landing-wind", type=float, default=None, metavar="MPS",
                    help="mean wind of the landing runs (default: the landing scenario's own, 1.5 m/s with turbulence)")
+    p.add_argument("--part", choices=["all", "tracking", "landing"], default="all",
+                   help="run only the tracking or only the landing part (default all)")
     p.add_argument("--quick", action="store_true",
                    help="10 landing runs, 20 s of tracking at 5.6 m/s with the wind gains")
     p.add_argument("--mavlink", action="store_true", help="fly every run over MAVLink on loopback")
+    p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
+    p.add_argument("--results", default=None, metavar="FILE.jsonl",
+                   help="append one JSON line per finished run to FILE (for --resume / merging)")
+    p.add_argument("--resume", action="store_true",
+                   help="skip the runs already in --results (same protocol and seed) and report over all")
+    p.add_argument("--skip-takeoff-render", action="store_true",
+                   help="landing runs: no events while PX4 climbs on its own (faster; acquisition from cold)")
 
 
-def _fly(scenario: str, seed: int, duration_s: float, wind_mps: float | None, gains: str, land_after_s=None,
-         mavlink=False, score_s=None, start_on_pad=False):
+def _config(gains: str):
     import dataclasses
 
     from ..config import Config
-    from ..control.closed_loop import fly
     from ..control.controller import with_gains
 
     cfg = Config()
-    cfg = dataclasses.replace(cfg, control=with_gains(cfg.control, gains))
-    kw = {} if wind_mps is None else {"wind_mps": float(wind_mps)}
-    return fly(scenario, seed=seed, duration_s=duration_s, land_after_s=land_after_s, mavlink=mavlink, config=cfg,
-               sim_kwargs=kw, stop_after_touchdown_s=0.5, score_s=score_s, start_on_pad=start_on_pad)
+    return dataclasses.replace(cfg, control=with_gains(cfg.control, gains))
+
+
+def _common(s: dict) -> dict:
+    return {"n_nan_commands": int(s["n_nan_commands"]), "n_out_of_limit_commands": int(s["n_out_of_limit_commands"]),
+            "hover_latency_windows_max": int(s["hover_latency_windows_max"]), "track_losses": int(s["track_losses"]),
+            "wall_s": float(s["wall_s"]), "final_state": s["final_state"]}
+
+
+def _tracking_job(job: dict) -> dict:
+    """One tracking run (a worker process may run it): the JSON record of its result."""
+    from ..control.closed_loop import fly
+
+    kw = {"wind_mps": float(job["wind_mps"])}
+    s = fly(job["scenario"], seed=job["seed"], duration_s=job["duration_s"] + 40.0, mavlink=job["mavlink"],
+            config=_config(job["gains"]), sim_kwargs=kw, stop_after_touchdown_s=0.5, score_s=job["duration_s"])
+    tr = s["tracking"]
+    return {**job, **_common(s), **tr, "scored_s": tr["samples"] * 0.005}
+
+
+def _landing_job(job: dict) -> dict:
+    """One takeoff-track-land run from the docking pad: the JSON record of its result."""
+    from ..control.closed_loop import fly
+
+    kw = {} if job["wind_mps"] is None else {"wind_mps": float(job["wind_mps"])}
+    s = fly(job["scenario"], seed=job["seed"], duration_s=60.0, land_after_s=job["track_s"], mavlink=job["mavlink"],
+            config=_config(job["gains"]), sim_kwargs=kw, stop_after_touchdown_s=0.5, start_on_pad=True,
+            render_after_land=False, render_takeoff=not job["skip_takeoff_render"])
+    ld = s["landing"]
+    return {**job, **_common(s), "touchdown": bool(ld["touchdown"]),
+            "error_m": ld.get("touchdown_error_m", float("nan")),
+            "time_to_land_s": ld.get("time_to_land_s", float("nan")),
+            "aborts": sum("abort" in tr[3] or "lost" in tr[3] for tr in s["transitions"])}
+
+
+def _run_job(job: dict) -> dict:
+    try:
+        return (_tracking_job if job["kind"] == "tracking" else _landing_job)(job)
+    except Exception as exc:  # a crashed run is reported as such, the batch goes on
+        return {**job, "error": f"{type(exc).__name__}: {exc}"}
+
+
+PROTOCOL_KEYS = ("kind", "scenario", "seed", "gains", "wind_mps", "duration_s", "track_s", "mavlink",
+                 "skip_takeoff_render")
+
+
+def _key(rec: dict) -> tuple:
+    return tuple(json.dumps(rec.get(k)) for k in PROTOCOL_KEYS)
+
+
+def _load_results(path) -> list[dict]:
+    from pathlib import Path
+
+    from ..errors import InputError
+
+    p = Path(path)
+    if not p.exists():
+        return []
+    lines = p.read_text(encoding="utf-8").splitlines()
+    out = []
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i == len(lines):
+                continue  # a last line cut short by an interrupted run
+            raise InputError(f"{p}:{i}: not a JSON line") from None
+    return out
+
+
+def _execute(jobs: list[dict], n_jobs: int, sink) -> list[dict]:
+    """Run ``jobs`` (in ``n_jobs`` processes), calling ``sink(record)`` as each finishes; progress on stderr."""
+    done: list[dict] = []
+    t0 = time.perf_counter()
+    n = len(jobs)
+
+    def report(rec: dict) -> None:
+        done.append(rec)
+        sink(rec)
+        el = time.perf_counter() - t0
+        eta = el / len(done) * (n - len(done))
+        if "error" in rec:
+            what = f"FAILED: {rec['error']}"
+        elif rec["kind"] == "tracking":
+            what = f"tracking {rec['gains']} {rec['wind_mps']:g} m/s: {rec['rmse_pos_m']:.3f} m, " \
+                   f"{rec['rmse_yaw_deg']:.2f} deg"
+        else:
+            what = (f"landing seed {rec['seed']}: touchdown {100 * rec['error_m']:.1f} cm" if rec["touchdown"]
+                    else f"landing seed {rec['seed']}: no touchdown ({rec['final_state']})")
+        print(f"eval control: [{len(done)}/{n}] {what} ({rec.get('wall_s', float('nan')):.0f} s; "
+              f"elapsed {el / 60:.1f} min, ETA {eta / 60:.1f} min)", file=sys.stderr, flush=True)
+
+    if n_jobs <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            report(_run_job(job))
+        return done
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=n_jobs, mp_context=mp.get_context("spawn")) as ex:
+        futs = [ex.submit(_run_job, j) for j in jobs]
+        try:
+            for f in as_completed(futs):
+                report(f.result())
+        except KeyboardInterrupt:
+            for f in futs:
+                f.cancel()
+            raise
+    return done
 
 
 def run(args) -> Report:
+    from ..control.controller import GAIN_PRESETS
     from ..errors import InputError
 
     runs = 10 if args.quick else args.runs
@@ -90,76 +217,114 @@ def run(args) -> Report:
     except ValueError:
         raise InputError(f"--winds must be comma-separated numbers, got {args.winds!r}") from None
     gains = ["wind"] if args.quick else [g.strip() for g in str(args.gains).split(",") if g.strip()]
-    from ..control.controller import GAIN_PRESETS
-
     for g in gains + [args.landing_gains]:
         if g not in GAIN_PRESETS:
             raise InputError(f"unknown gain preset {g!r}; choose from {', '.join(GAIN_PRESETS)}")
-    if runs < 0 or not dur > 0 or not winds:
+    part = getattr(args, "part", "all")
+    if runs < 0 or not dur > 0 or (part != "landing" and not winds):
         raise InputError("--runs must be >= 0, --duration > 0 and --winds non-empty")
-    rep = Report("evperiscope eval control: closed-loop tracking and landing")
+    n_jobs = int(getattr(args, "jobs", 1) or 1)
+    if n_jobs < 1:
+        raise InputError(f"--jobs must be >= 1, got {n_jobs}")
+    results_path = getattr(args, "results", None)
+    resume = bool(getattr(args, "resume", False))
+    if resume and not results_path:
+        raise InputError("--resume needs --results FILE.jsonl")
+    skip_takeoff = bool(getattr(args, "skip_takeoff_render", False))
+
+    jobs: list[dict] = []
+    if part in ("all", "tracking"):
+        for g in gains:
+            for i, w in enumerate(winds):
+                jobs.append({"kind": "tracking", "scenario": args.scenario, "seed": args.seed + i, "gains": g,
+                             "wind_mps": float(w), "duration_s": float(dur), "track_s": None,
+                             "mavlink": bool(args.mavlink), "skip_takeoff_render": None})
+    if part in ("all", "landing"):
+        for k in range(runs):
+            jobs.append({"kind": "landing", "scenario": args.landing_scenario, "seed": args.seed + 1000 + k,
+                         "gains": args.landing_gains,
+                         "wind_mps": None if args.landing_wind is None else float(args.landing_wind),
+                         "duration_s": None, "track_s": float(args.track_s), "mavlink": bool(args.mavlink),
+                         "skip_takeoff_render": skip_takeoff})
+    wanted = {_key(j): j for j in jobs}
+    have: dict[tuple, dict] = {}
+    if resume:
+        for rec in _load_results(results_path):
+            if "error" not in rec and _key(rec) in wanted:
+                have[_key(rec)] = rec  # the last record of a run wins
+    todo = [j for j in jobs if _key(j) not in have]
+    if resume:
+        print(f"eval control: {len(have)} of {len(jobs)} runs taken from {results_path}, {len(todo)} to fly",
+              file=sys.stderr, flush=True)
+
+    fh = open(results_path, "a", encoding="utf-8") if results_path else None
+
+    def sink(rec: dict) -> None:
+        if fh is not None:
+            fh.write(json.dumps(rec, default=float) + "\n")
+            fh.flush()
+
     wall0 = time.perf_counter()
-    n_nan = n_bad = 0
-    worst_hover = 0
+    try:
+        fresh = _execute(todo, n_jobs, sink)
+    finally:
+        if fh is not None:
+            fh.close()
+    by_key = dict(have)
+    failed = []
+    for rec in fresh:
+        if "error" in rec:
+            failed.append(rec)
+        else:
+            by_key[_key(rec)] = rec
+    recs = [by_key.get(_key(j)) for j in jobs]
+    return _report(args, dur, winds, gains, runs, jobs, recs, failed, time.perf_counter() - wall0, n_jobs,
+                   len(have))
 
-    # ---------------------------------------------------------------- tracking
-    t = rep.table(f"Tracking 1.5 m above the camera, {dur:g} s scored per wind (truth vs target)",
-                  ["gains", "wind (m/s)", "wind (mph)", "pos RMSE (m)", "x (m)", "y (m)", "z (m)", "yaw RMSE (deg)",
-                   "max pos err (m)", "paper pos (m)", "paper yaw (deg)", "target met"])
-    tracking = []
-    for g, i, w in [(g, i, w) for g in gains for i, w in enumerate(winds)]:
-        s = _fly(args.scenario, args.seed + i, dur + 40.0, w, g, mavlink=args.mavlink, score_s=dur)
-        tr = s["tracking"]
-        n_nan += s["n_nan_commands"]
-        n_bad += s["n_out_of_limit_commands"]
-        worst_hover = max(worst_hover, s["hover_latency_windows_max"])
-        met = tr["rmse_pos_m"] <= TARGET_POS_M and tr["rmse_yaw_deg"] <= TARGET_YAW_DEG
-        t.add(g, w, w / MPH, tr["rmse_pos_m"], *tr["rmse_xyz_m"], tr["rmse_yaw_deg"], tr["max_pos_m"],
-              PAPER_POS_M, PAPER_YAW_DEG, "yes" if met else "no")
-        print(f"eval control: tracking {g} gains, {w:g} m/s: {tr['rmse_pos_m']:.3f} m, {tr['rmse_yaw_deg']:.2f} deg "
-              f"({s['wall_s']:.0f} s)", file=sys.stderr, flush=True)
-        tracking.append({"gains": g, "wind_mps": w, **tr, "scored_s": tr["samples"] * 0.005,
-                         "wall_s": s["wall_s"], "track_losses": s["track_losses"]})
 
-    # ---------------------------------------------------------------- landings
-    winds_land = [args.landing_wind] * runs
-    errs, ttl, ok, results = [], [], [], []
-    for k in range(runs):
-        seed = args.seed + 1000 + k
-        s = _fly(args.landing_scenario, seed, 60.0, winds_land[k], args.landing_gains, land_after_s=args.track_s,
-                 mavlink=args.mavlink, start_on_pad=True)
-        n_nan += s["n_nan_commands"]
-        n_bad += s["n_out_of_limit_commands"]
-        worst_hover = max(worst_hover, s["hover_latency_windows_max"])
-        ld = s["landing"]
-        e = ld.get("touchdown_error_m", float("nan"))
-        errs.append(e)
-        ttl.append(ld.get("time_to_land_s", float("nan")))
-        ok.append(bool(ld["touchdown"] and e < CAPTURE_M))
-        print(f"eval control: landing {k + 1}/{runs} (seed {seed}): "
-              + (f"touchdown {100 * e:.1f} cm" if ld["touchdown"] else f"no touchdown ({s['final_state']})")
-              + f" ({s['wall_s']:.0f} s)", file=sys.stderr, flush=True)
-        results.append({"seed": seed, "touchdown": ld["touchdown"], "wall_s": s["wall_s"],
-                        "error_m": e, "time_to_land_s": ttl[-1], "final_state": s["final_state"],
-                        "aborts": sum("abort" in tr[3] or "lost" in tr[3] for tr in s["transitions"])})
-    errs_a = np.array(errs, dtype=float)
-    fin = errs_a[np.isfinite(errs_a)]
-    ttl_a = np.array(ttl, dtype=float)
-    ttl_f = ttl_a[np.isfinite(ttl_a)]
-    land = {"runs": runs, "success": int(sum(ok)), "success_rate": (sum(ok) / runs) if runs else float("nan"),
-            "touchdowns": int(fin.size),
-            "median_error_m": float(np.median(fin)) if fin.size else float("nan"),
-            "p90_error_m": float(np.percentile(fin, 90)) if fin.size else float("nan"),
-            "max_error_m": float(fin.max()) if fin.size else float("nan"),
-            "median_time_to_land_s": float(np.median(ttl_f)) if ttl_f.size else float("nan"),
-            "max_time_to_land_s": float(ttl_f.max()) if ttl_f.size else float("nan")}
-    if runs:
+def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_resumed) -> Report:
+    rep = Report("evperiscope eval control: closed-loop tracking and landing")
+    n_nan = n_bad = worst_hover = 0
+    for r in recs:
+        if r is not None:
+            n_nan += r["n_nan_commands"]
+            n_bad += r["n_out_of_limit_commands"]
+            worst_hover = max(worst_hover, r["hover_latency_windows_max"])
+    tracking = [r for j, r in zip(jobs, recs) if j["kind"] == "tracking" and r is not None]
+    if any(j["kind"] == "tracking" for j in jobs):
+        t = rep.table(f"Tracking 1.5 m above the camera, {dur:g} s scored per wind (truth vs target)",
+                      ["gains", "wind (m/s)", "wind (mph)", "pos RMSE (m)", "x (m)", "y (m)", "z (m)",
+                       "yaw RMSE (deg)", "max pos err (m)", "paper pos (m)", "paper yaw (deg)", "target met"])
+        for r in tracking:
+            met = r["rmse_pos_m"] <= TARGET_POS_M and r["rmse_yaw_deg"] <= TARGET_YAW_DEG
+            t.add(r["gains"], r["wind_mps"], r["wind_mps"] / MPH, r["rmse_pos_m"], *r["rmse_xyz_m"],
+                  r["rmse_yaw_deg"], r["max_pos_m"], PAPER_POS_M, PAPER_YAW_DEG, "yes" if met else "no")
+    lrecs = [r for j, r in zip(jobs, recs) if j["kind"] == "landing"]
+    land: dict = {}
+    if lrecs:
+        flown = [r for r in lrecs if r is not None]
+        errs_a = np.array([r["error_m"] if r["touchdown"] else np.nan for r in flown], dtype=float)
+        fin = errs_a[np.isfinite(errs_a)]
+        ttl_a = np.array([r["time_to_land_s"] for r in flown], dtype=float)
+        ttl_f = ttl_a[np.isfinite(ttl_a)]
+        n_ok = int(np.sum(fin < CAPTURE_M))
+        wall_runs = np.array([r["wall_s"] for r in flown], dtype=float)
+        land = {"runs": runs, "flown": len(flown), "success": n_ok,
+                "success_rate": (n_ok / runs) if runs else float("nan"),
+                "touchdowns": int(fin.size),
+                "median_error_m": float(np.median(fin)) if fin.size else float("nan"),
+                "p90_error_m": float(np.percentile(fin, 90)) if fin.size else float("nan"),
+                "max_error_m": float(fin.max()) if fin.size else float("nan"),
+                "median_time_to_land_s": float(np.median(ttl_f)) if ttl_f.size else float("nan"),
+                "max_time_to_land_s": float(ttl_f.max()) if ttl_f.size else float("nan"),
+                "median_wall_s_per_run": float(np.median(wall_runs)) if wall_runs.size else float("nan"),
+                "aborts": int(sum(r["aborts"] for r in flown))}
         wdesc = "the scenario's wind" if args.landing_wind is None else f"{args.landing_wind:g} m/s wind"
         lt = rep.table(f"{runs} seeded takeoff-track-land runs ({args.landing_scenario}, {wdesc}, "
                        f"{args.landing_gains} gains; capture: error < {CAPTURE_M} m)",
                        ["success", "rate", "median err (m)", "p90 err (m)", "max err (m)",
                         "median time to land (s)", "max time to land (s)", "target met"])
-        met = land["success_rate"] >= 0.99 and land["median_error_m"] < 0.03
+        met = len(flown) == runs and land["success_rate"] >= 0.99 and land["median_error_m"] < 0.03
         lt.add(f"{land['success']}/{runs}", land["success_rate"], land["median_error_m"], land["p90_error_m"],
                land["max_error_m"], land["median_time_to_land_s"], land["max_time_to_land_s"],
                "yes" if met else "no")
@@ -168,14 +333,22 @@ def run(args) -> Report:
         for a, b in zip(edges[:-1], edges[1:]):
             ht.add(f"[{a:.2f}, {b:.2f})" if math.isfinite(b) else f">= {a:.2f}",
                    int(np.sum((fin >= a) & (fin < b))))
-        ht.add("no touchdown", int(runs - fin.size))
+        ht.add("no touchdown", int(len(flown) - fin.size))
+        if len(flown) < runs:
+            ht.add("not flown / failed", runs - len(flown))
     ct = rep.table("Commands over every run", ["NaN commands", "out-of-limit commands", "worst hover latency (windows)"])
     ct.add(n_nan, n_bad, worst_hover)
-    wall = time.perf_counter() - wall0
-    rep.notes.append(f"wall time {wall:.1f} s on this machine ({len(winds)} tracking runs, {runs} landing runs)")
+    n_tr = sum(j["kind"] == "tracking" for j in jobs)
+    rep.notes.append(f"wall time {wall:.1f} s on this machine, {n_jobs} job(s) ({n_tr} tracking runs, "
+                     f"{len(jobs) - n_tr} landing runs; {n_resumed} taken from --results)")
+    for r in failed:
+        rep.notes.append(f"run FAILED ({r['kind']} seed {r['seed']}): {r['error']}")
     rep.notes.append("tracking error = true T_cam_body position minus the target (0, 0, 1.5 m), scored while "
                      "tracking from 3 s after the hand-over; touchdown error = horizontal distance of the UAV "
-                     "body origin from the camera axis (pad centre) when the vehicle reports landed")
-    rep.data = {"tracking": tracking, "landing": land, "landing_runs": results, "n_nan_commands": n_nan,
-                "n_out_of_limit_commands": n_bad, "worst_hover_latency_windows": worst_hover, "wall_s": wall}
+                     "body origin from the camera axis (pad centre) when the vehicle reports landed; events "
+                     "are not rendered after the land command (PX4 lands on its own)"
+                     + (", nor during PX4's takeoff" if getattr(args, "skip_takeoff_render", False) else ""))
+    rep.data = {"tracking": tracking, "landing": land, "landing_runs": [r for r in lrecs if r is not None],
+                "n_nan_commands": n_nan, "n_out_of_limit_commands": n_bad,
+                "worst_hover_latency_windows": worst_hover, "wall_s": wall, "failed_runs": failed}
     return rep
