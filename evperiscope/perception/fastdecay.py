@@ -9,15 +9,21 @@ but nothing walks the whole set of non-zero pixels per window:
 * each live pixel sits in a *death bucket*: the window where its value will
   have decayed to the floor if no event comes. Every window empties its own
   bucket: pixels still above the floor (they received events) move to their
-  new bucket, the others leave the non-zero set and their sums are removed;
+  new bucket, the others leave the non-zero set and their sums are removed.
+  A bucket is a list of fixed-size chunks (read in sequence, so the pixels'
+  values are loaded independently, not along a linked list);
 * the pixels above the threshold can only be the ones touched in this window
   or the ones above the threshold in the previous window, unless the threshold
   fell by more than one window's decay: then (rarely) the whole image is
   scanned.
 
-The sums are recomputed exactly at every renormalization of the accumulator
-(every ``RENORM_TAUS`` tau), which bounds float drift. Per window the cost is
-O(events + pixels dying + pixels above the threshold).
+Per pixel the hot path keeps 5 bytes (float32 accumulator, one flag byte: live,
+touched in this window) and per raw pixel one 8-byte record (rectified index,
+area weight): the image's state is mostly out of cache when a window starts, so
+the cost is the cache lines touched. The sums are recomputed exactly at every
+renormalization of the accumulator (every ``RENORM_TAUS`` tau), which bounds
+float drift. Per window the cost is O(events + pixels dying + pixels above the
+threshold).
 """
 
 from __future__ import annotations
@@ -31,10 +37,15 @@ from ..events import EVENT_DTYPE
 from .decay import RENORM_TAUS, DecaySnapshot
 
 RING = 1024
-RAW_SUM_EVENTS_PER_PIXEL = 4
+"""Death buckets (windows); longer lifetimes are re-examined every RING windows."""
+CHUNK = 64
+"""Pixels per bucket chunk."""
+RAW_SUM_EVENTS_PER_PIXEL = 1
 """Windows with at least this many events per live pixel take :func:`_scatter_raw` (time weights summed
 per raw pixel first); sparser windows the direct :func:`_scatter`. Both give S to float rounding."""
-"""Death buckets (windows); longer lifetimes are re-examined every RING windows."""
+
+LIVE = np.uint8(1)
+TOUCHED = np.uint8(2)
 
 
 @njit(cache=True, nogil=True)
@@ -52,16 +63,16 @@ def _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring):
 
 
 @njit(cache=True, nogil=True, inline="never")
-def _scatter(acc, touched, cand, old, ev, t0, k, lut, base, ridx, wtab, use_tab, width, height):
+def _scatter(acc, flag, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height):
     """Add one window's event weights; lists the pixels touched for the first time in this window
-    (``cand[:nc]``) with their values before it (``old[:nc]``). Returns ``nc``.
+    (``cand[:nc]``) with their values before it (``old[:nc]``), marks them TOUCHED. Returns ``nc``.
 
     Branch-free bookkeeping: every event writes its pixel and old value into the next free slot
     of ``cand`` / ``old`` and the slot is kept only on the first touch (``cand`` has one spare slot).
+    ``lki[r, 0]`` / ``lkw[r, 1]`` are the rectified index and weight of raw pixel ``r`` (one record).
     """
     nl = lut.shape[0]
     nc = 0
-    kk32 = np.int32(k)
     for i in range(ev.shape[0]):
         xi = np.int64(ev[i].x)
         yi = np.int64(ev[i].y)
@@ -69,27 +80,27 @@ def _scatter(acc, touched, cand, old, ev, t0, k, lut, base, ridx, wtab, use_tab,
             continue
         r = yi * width + xi
         if use_tab:
-            j = np.int64(ridx[r])
+            j = np.int64(lki[r, 0])
             if j < 0:
                 continue
-            wgt = np.float64(wtab[r])
+            wgt = np.float64(lkw[r, 1])
         else:
             j = r
             wgt = 1.0
         d = ev[i].t - t0
         d = min(max(d, 0), nl - 1)
         a = acc[j]
-        first = touched[j] != kk32
-        touched[j] = kk32
+        f = flag[j]
+        flag[j] = f | TOUCHED
         cand[nc] = j
         old[nc] = a
-        nc += np.int64(first)
+        nc += np.int64((f & TOUCHED) == 0)
         acc[j] = a + np.float32(base * lut[d] * wgt)
     return nc
 
 
 @njit(cache=True, nogil=True, inline="never")
-def _scatter_raw(acc, touched, cand, old, racc, rlist, ev, t0, k, lut, base, ridx, wtab, use_tab, width, height):
+def _scatter_raw(acc, flag, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height):
     """:func:`_scatter` for dense windows (many events per pixel).
 
     Per event only the time weight ``lut[t - t0]`` is summed, in float64, on the event's *raw* pixel
@@ -108,38 +119,55 @@ def _scatter_raw(acc, touched, cand, old, racc, rlist, ev, t0, k, lut, base, rid
         d = ev[i].t - t0
         d = min(max(d, 0), nl - 1)
         a = racc[r]
-        if a == 0.0:  # predictable here: most events hit a pixel already hit in this window
-            rlist[nr] = r
-            nr += 1
+        rlist[nr] = r
+        nr += np.int64(a == 0.0)
         racc[r] = a + lut[d]
     nc = 0
-    kk32 = np.int32(k)
     for q in range(nr):
         r = rlist[q]
         tw = racc[r]
         racc[r] = 0.0
         if use_tab:
-            j = np.int64(ridx[r])
+            j = np.int64(lki[r, 0])
             if j < 0:
                 continue
-            wgt = np.float64(wtab[r])
+            wgt = np.float64(lkw[r, 1])
         else:
             j = r
             wgt = 1.0
         a = acc[j]
-        if touched[j] != kk32:
-            touched[j] = kk32
-            cand[nc] = j
-            old[nc] = a
-            nc += 1
+        f = flag[j]
+        flag[j] = f | TOUCHED
+        cand[nc] = j
+        old[nc] = a
+        nc += np.int64((f & TOUCHED) == 0)
         acc[j] = a + np.float32(base * tw * wgt)
     return nc
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _push(b, j, chunks, cnext, bhead, btail, bfill, free, meta):
+    """Append pixel ``j`` to bucket ``b`` (``meta[0]`` = number of free chunks on the ``free`` stack)."""
+    t = btail[b]
+    if t < 0 or bfill[b] == chunks.shape[1]:
+        meta[0] -= 1
+        c = free[meta[0]]
+        cnext[c] = -1
+        if t < 0:
+            bhead[b] = c
+        else:
+            cnext[t] = c
+        btail[b] = c
+        bfill[b] = 0
+        t = c
+    chunks[t, bfill[b]] = j
+    bfill[b] += 1
+
+
 @njit(cache=True, nogil=True)
-def _kernel(acc, flag, nxt, head, touched, above, n_above_prev, cand, old, racc, rlist, sums, ev, t0, t1, k, t_ref,
-            lut, base, ridx, wtab, use_tab, width, height, tau_us, floor, k_std, peak_frac, thr_prev,
-            margin, ring, raw_sum):
+def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_prev, cand, old, racc, rlist,
+            sums, ev, t0, t1, k, t_ref, lut, base, lki, lkw, use_tab, width, height, tau_us, floor, k_std, peak_frac,
+            thr_prev, margin, ring, raw_sum):
     """One window. ``sums`` = [n, S1, S2] over live pixels in accumulator units (updated in place).
 
     Returns (n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full_scan).
@@ -149,10 +177,9 @@ def _kernel(acc, flag, nxt, head, touched, above, n_above_prev, cand, old, racc,
     s1 = sums[1]
     s2 = sums[2]
     if raw_sum:
-        nc = _scatter_raw(acc, touched, cand, old, racc, rlist, ev, t0, k, lut, base, ridx, wtab, use_tab, width,
-                          height)
+        nc = _scatter_raw(acc, flag, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height)
     else:
-        nc = _scatter(acc, touched, cand, old, ev, t0, k, lut, base, ridx, wtab, use_tab, width, height)
+        nc = _scatter(acc, flag, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height)
     # running sums and new live pixels, once per touched pixel (not per event)
     for q in range(nc):
         j = cand[q]
@@ -160,42 +187,49 @@ def _kernel(acc, flag, nxt, head, touched, above, n_above_prev, cand, old, racc,
         an = np.float64(acc[j])
         s1 += an - a
         s2 += an * an - a * a
-        if flag[j] == 0:
-            flag[j] = 1
+        f = flag[j]
+        if (f & LIVE) == 0:
+            flag[j] = f | LIVE
             n_live += 1
             d = _death_window(an, t_ref, t1, k, w_us, tau_us, floor, ring)
             if d <= k:
                 d = k + 1
-            b = d % ring
-            nxt[j] = head[b]
-            head[b] = j
+            _push(d % ring, j, chunks, cnext, bhead, btail, bfill, free, meta)
     # empty this window's death bucket
     b = k % ring
-    j = head[b]
-    head[b] = -1
+    c = bhead[b]
+    last = btail[b]
+    fill_last = bfill[b]
+    bhead[b] = -1
+    btail[b] = -1
+    bfill[b] = 0
     scale = math.exp(-(t1 - t_ref) / tau_us)
-    while j >= 0:
-        nj = nxt[j]
-        a = np.float64(acc[j])
-        if a * scale <= floor:
-            s1 -= a
-            s2 -= a * a
-            n_live -= 1
-            acc[j] = 0.0
-            flag[j] = 0
-            nxt[j] = -1
-        else:
-            d = _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring)
-            if d <= k:
-                d = k + 1
-            bb = d % ring
-            nxt[j] = head[bb]
-            head[bb] = j
-        j = nj
+    while c >= 0:
+        m = fill_last if c == last else chunks.shape[1]
+        for q in range(m):
+            j = chunks[c, q]
+            a = np.float64(acc[j])
+            if a * scale <= floor:
+                s1 -= a
+                s2 -= a * a
+                n_live -= 1
+                acc[j] = 0.0
+                flag[j] = flag[j] & TOUCHED
+            else:
+                d = _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring)
+                if d <= k:
+                    d = k + 1
+                _push(d % ring, j, chunks, cnext, bhead, btail, bfill, free, meta)
+        nc_ = cnext[c]
+        free[meta[0]] = c
+        meta[0] += 1
+        c = nc_
     sums[0] = n_live
     sums[1] = s1
     sums[2] = s2
     if n_live <= 0:
+        for q in range(nc):
+            flag[cand[q]] &= LIVE
         return 0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, np.zeros((0, 0), dtype=np.uint8), False
     mean = scale * s1 / n_live
     var = scale * scale * s2 / n_live - mean * mean
@@ -203,8 +237,9 @@ def _kernel(acc, flag, nxt, head, touched, above, n_above_prev, cand, old, racc,
     # candidates: touched now, or above the threshold last window
     for q in range(n_above_prev):
         j = above[q]
-        if touched[j] != k and flag[j] != 0:
-            touched[j] = np.int32(k)
+        f = flag[j]
+        if f == LIVE:  # live and not touched yet
+            flag[j] = f | TOUCHED
             cand[nc] = j
             nc += 1
     vmax = 0.0
@@ -221,7 +256,7 @@ def _kernel(acc, flag, nxt, head, touched, above, n_above_prev, cand, old, racc,
         npix = width * height
         vmax2 = 0.0
         for j in range(npix):
-            if flag[j] != 0:
+            if flag[j] & LIVE:
                 v = np.float64(acc[j]) * scale
                 if v > vmax2:
                     vmax2 = v
@@ -230,7 +265,7 @@ def _kernel(acc, flag, nxt, head, touched, above, n_above_prev, cand, old, racc,
         if vmax > 0 and thr > peak_frac * vmax:
             thr = peak_frac * vmax
         for j in range(npix):
-            if flag[j] != 0 and np.float64(acc[j]) * scale > thr:
+            if (flag[j] & LIVE) and np.float64(acc[j]) * scale > thr:
                 above[na] = j
                 na += 1
     else:
@@ -239,6 +274,8 @@ def _kernel(acc, flag, nxt, head, touched, above, n_above_prev, cand, old, racc,
             if np.float64(acc[j]) * scale > thr:
                 above[na] = j
                 na += 1
+    for q in range(nc):  # the window is done: clear the touched marks
+        flag[cand[q]] &= LIVE
     if na == 0:
         return n_live, mean, std, vmax, thr, 0, 0, 0, np.zeros((0, 0), dtype=np.uint8), full
     u0 = width
@@ -284,9 +321,22 @@ def _renormalize(acc, flag, factor, sums):
     sums[2] = s2
 
 
+def pack_lookup(lookup) -> np.ndarray:
+    """One 8-byte record per raw pixel: (rectified index as int32, area weight as float32), shape (N, 2) int32.
+
+    ``lookup`` is :func:`evperiscope.perception.decay.fused_lookup`'s ``(ridx, weight)``; read the weight
+    column through ``.view(np.float32)``.
+    """
+    ridx, wt = lookup
+    rec = np.empty((ridx.shape[0], 2), dtype=np.int32)
+    rec[:, 0] = ridx
+    rec[:, 1] = np.ascontiguousarray(wt, dtype=np.float32).view(np.int32)
+    return rec
+
+
 _EMPTY = np.zeros(0, dtype=EVENT_DTYPE)
-_NO_RIDX = np.zeros(1, dtype=np.int32)
-_NO_W = np.ones(1, dtype=np.float32)
+_NO_LKI = np.zeros((1, 2), dtype=np.int32)
+_NO_LKW = np.ones((1, 2), dtype=np.float32)
 
 
 class FastDecay:
@@ -296,24 +346,33 @@ class FastDecay:
         self.width, self.height = int(width), int(height)
         n = self.width * self.height
         self.acc = np.zeros(n, dtype=np.float32)
-        self.flag = np.zeros(n, dtype=np.uint8)
-        self.nxt = np.full(n, -1, dtype=np.int32)
-        self.head = np.full(RING, -1, dtype=np.int32)
-        self.touched = np.full(n, -1, dtype=np.int32)
+        self.flag = np.zeros(n, dtype=np.uint8)  # bit 0: live (S > floor), bit 1: touched in this window
+        n_chunks = n // CHUNK + RING + 2
+        self.chunks = np.zeros((n_chunks, CHUNK), dtype=np.int32)
+        self.cnext = np.full(n_chunks, -1, dtype=np.int32)
+        self.free = np.zeros(n_chunks, dtype=np.int32)
+        self.bhead = np.full(RING, -1, dtype=np.int32)
+        self.btail = np.full(RING, -1, dtype=np.int32)
+        self.bfill = np.zeros(RING, dtype=np.int32)
+        self.meta = np.zeros(1, dtype=np.int64)
         self.above = np.zeros(n, dtype=np.int32)
         self.cand = np.zeros(n + 1, dtype=np.int32)  # one spare slot (see _scatter)
         self.old = np.zeros(n + 1, dtype=np.float32)
         self.racc = np.zeros(n, dtype=np.float64)  # per raw pixel, zero between windows
-        self.rlist = np.zeros(n, dtype=np.int32)
+        self.rlist = np.zeros(n + 1, dtype=np.int32)
         self.sums = np.zeros(3, dtype=np.float64)
+        self._lk_src = None
+        self._lki = self._lkw = None
         self.reset()
 
     def reset(self) -> None:
         self.acc[:] = 0.0
         self.flag[:] = 0
-        self.nxt[:] = -1
-        self.head[:] = -1
-        self.touched[:] = -1
+        self.bhead[:] = -1
+        self.btail[:] = -1
+        self.bfill[:] = 0
+        self.free[:] = np.arange(self.free.shape[0], dtype=np.int32)
+        self.meta[0] = self.free.shape[0]
         self.sums[:] = 0.0
         self.n_above = 0
         self.thr_prev = 0.0
@@ -333,9 +392,21 @@ class FastDecay:
             self._lut_key = key
         return self._lut
 
+    def _packed(self, lookup):
+        if lookup is None:
+            return _NO_LKI, _NO_LKW, False
+        if self._lk_src is None or self._lk_src[0] is not lookup[0] or self._lk_src[1] is not lookup[1]:
+            rec = pack_lookup(lookup)
+            self._lki, self._lkw = rec, rec.view(np.float32)
+            self._lk_src = (lookup[0], lookup[1])
+        return self._lki, self._lkw, True
+
     def window(self, events: np.ndarray, t0_us: int, t1_us: int, tau_ms: float, lookup, floor: float,
                threshold_k: float, peak_fraction: float, margin_px: int):
-        """Add one window; returns ``(mean, std, vmax, thr, n_above, x0, y0, roi)`` of S after it."""
+        """Add one window; returns ``(mean, std, vmax, thr, n_above, x0, y0, roi)`` of S after it.
+
+        ``lookup`` is :func:`evperiscope.perception.decay.fused_lookup` of the camera, or None.
+        """
         tau_us = float(tau_ms) * 1000.0
         if (self.t_end_us is not None and t0_us < self.t_end_us) or (self.tau_us is not None
                                                                      and tau_us != self.tau_us):
@@ -351,19 +422,15 @@ class FastDecay:
         w = max(1, int(t1_us - t0_us))
         lut = self._lut_for(w, tau_us)
         base = math.exp((t0_us - self.t_ref_us) / tau_us)
-        if lookup is not None:
-            ridx, wt = lookup
-            use = True
-        else:
-            ridx, wt, use = _NO_RIDX, _NO_W, False
+        lki, lkw, use = self._packed(lookup)
         self.k += 1
         ev = events if events.shape[0] else _EMPTY
         raw = ev.shape[0] >= RAW_SUM_EVENTS_PER_PIXEL * max(self.n_live, 1000)
-        out = _kernel(self.acc, self.flag, self.nxt, self.head, self.touched, self.above, self.n_above,
-                      self.cand, self.old, self.racc, self.rlist, self.sums, ev, np.int64(t0_us), np.int64(t1_us), np.int32(self.k),
-                      float(self.t_ref_us), lut, base, ridx, wt, use, self.width, self.height, tau_us,
-                      float(floor), float(threshold_k), float(peak_fraction), float(self.thr_prev),
-                      int(margin_px), RING, raw)
+        out = _kernel(self.acc, self.flag, self.chunks, self.cnext, self.bhead, self.btail, self.bfill, self.free,
+                      self.meta, self.above, self.n_above, self.cand, self.old, self.racc, self.rlist, self.sums, ev,
+                      np.int64(t0_us), np.int64(t1_us), np.int64(self.k), float(self.t_ref_us), lut, base, lki, lkw,
+                      use, self.width, self.height, tau_us, float(floor), float(threshold_k), float(peak_fraction),
+                      float(self.thr_prev), int(margin_px), RING, raw)
         n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full = out
         self.n_above = int(n_above)
         self.thr_prev = float(thr) if n_live else 0.0
@@ -380,4 +447,4 @@ class FastDecay:
         return DecaySnapshot(self.width, self.height, idx, val)
 
 
-__all__ = ["FastDecay", "RING"]
+__all__ = ["FastDecay", "RING", "pack_lookup"]
