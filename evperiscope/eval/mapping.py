@@ -33,6 +33,7 @@ import time
 
 import numpy as np
 
+from ..errors import InputError
 from ..mapping.occupancy import MapConfig, VoxelMap
 from ..mapping.periscope import (REGISTRATIONS, T_UGV_EVCAM, EstimateNoise, ImuAttitude, RelPoseFuser,
                                  TrackingMotion, VioDrift, WindSpec, depthcam_in_world, registration_pose)
@@ -40,7 +41,7 @@ from ..mapping.tracker import PurePursuit
 from ..mapping.ugv import Unicycle
 from ..report import Report
 from ..sim.world import World
-from ..sim.world_sensors import UgvLidar, ugv_camera_sensor, uav_depth_sensor
+from ..sim.world_sensors import LIDAR_MODELS, UgvLidar, ugv_camera_sensor, uav_depth_sensor
 
 HELP = "orchard mapping: occupied volume of UGV LiDAR / UGV camera / periscope, precision and recall vs truth"
 
@@ -49,21 +50,42 @@ PAPER_M3 = {"UGV LiDAR": 421.82, "UGV Camera": 146.13, "EVPeriscope": 314.25}
 
 def add_arguments(p) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and UAV motion (default 0)")
-    p.add_argument("--rate", type=float, default=5.0, help="depth camera integration rate, Hz (default 5; LiDAR 5 Hz)")
+    p.add_argument("--rate", type=float, default=5.0, help="depth camera integration rate, Hz (default 5)")
+    p.add_argument("--stride", type=int, default=2, help="integrate every n-th depth pixel in u and v (default 2)")
+    p.add_argument("--lidar", default="vlp16,os0-128",
+                   help="comma-separated UGV LiDAR models, each mapped on its own (default vlp16,os0-128; "
+                        f"choices {', '.join(LIDAR_MODELS)})")
+    p.add_argument("--lidar-rate", type=float, default=None,
+                   help="LiDAR sweep rate, Hz (default: each model's own, 10)")
     p.add_argument("--voxel", type=float, default=0.1, help="voxel size, m (default 0.1)")
     p.add_argument("--speed", type=float, default=0.8, help="UGV speed, m/s (default 0.8)")
+    p.add_argument("--rrd", metavar="FILE.rrd", default=None,
+                   help="record the periscope map through the Rerun bridge: height-coloured voxel tiles sent "
+                        "incrementally, the depth frustum, UAV and UGV poses and trajectories")
+    p.add_argument("--rrd-map", choices=REGISTRATIONS, default="fixed",
+                   help="which periscope registration --rrd records (default fixed)")
+
+
+def lidar_label(name: str) -> str:
+    return f"UGV LiDAR ({name})"
 
 
 def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed_mps: float = 0.8,
-                world: World | None = None, max_steps: int | None = None, lidar_rate_hz: float = 5.0,
+                world: World | None = None, max_steps: int | None = None, lidar_rate_hz: float | None = None,
                 alt_m: float = 1.5, depth_range_m: float = 8.0, occupied_logodds: float = 0.0,
-                stride: int = 2) -> dict:
-    """Drive the orchard row and build the maps. Returns dict name -> metrics (+ the maps under 'maps')."""
+                stride: int = 2, lidars=("vlp16", "os0-128"), observer=None, observe_map: str = "fixed") -> dict:
+    """Drive the orchard row and build the maps. Returns dict name -> metrics (+ the maps under 'maps').
+
+    ``lidars``: :data:`~evperiscope.sim.world_sensors.LIDAR_MODELS` names, each mapped at its own rate
+    (or ``lidar_rate_hz``). ``observer(step_dict)`` (e.g. ``viz.map_logger.MapFeed.observer``) is called at
+    every depth frame with the periscope map of registration ``observe_map``.
+    """
     world = world or World.scene("orchard")
     cfg = MapConfig(voxel_m=voxel_m, max_range_m=depth_range_m, occupied_logodds=occupied_logodds)
-    names = ["UGV LiDAR", "UGV Camera"] + [f"EVPeriscope ({k})" for k in REGISTRATIONS]
+    lidar_names = [lidar_label(n) for n in lidars]
+    names = lidar_names + ["UGV Camera"] + [f"EVPeriscope ({k})" for k in REGISTRATIONS]
     maps = {n: VoxelMap.around(world.bounds, (-0.3, 5.5), cfg) for n in names}
-    lidar = UgvLidar(seed=seed)
+    sensors = {lidar_label(n): UgvLidar.model(n, seed=seed) for n in lidars}
     ugvcam = ugv_camera_sensor(seed=seed + 1)
     uavcam = uav_depth_sensor(seed=seed + 2)
     motion = TrackingMotion(WindSpec(), seed=seed + 3, alt_m=alt_m)
@@ -76,10 +98,11 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
     driver = PurePursuit(world.drive_path, speed_mps=speed_mps, lookahead_m=1.0)
     dt = 0.02
     every = max(1, int(round(1.0 / (rate_hz * dt))))
-    every_lidar = max(1, int(round(1.0 / (lidar_rate_hz * dt))))
+    every_lidar = {n: max(1, int(round(1.0 / ((lidar_rate_hz or L.rate_hz) * dt)))) for n, L in sensors.items()}
     timings = {n: 0.0 for n in ("lidar", "camera", "periscope")}
     k = 0
-    n_frames = n_lidar = 0
+    n_frames = 0
+    n_lidar = {n: 0 for n in sensors}
     while not driver.done(ugv.pose) and k < 200_000 and (max_steps is None or k < max_steps):
         ugv.step(dt, driver.command(ugv.pose))
         T_w_ugv = ugv.T_world_ugv
@@ -89,10 +112,11 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
         T_o_uav = vio.step(dt, T_w_ugv @ T_UGV_EVCAM @ T_cb_true)
         T_cb_fused = fuser.step(dt, T_w_ugv, T_cb_est, T_o_uav)
         t0 = time.perf_counter()
-        if k % every_lidar == 0:
-            o, e, h, _ = lidar.scan(world, T_w_ugv)
-            maps["UGV LiDAR"].integrate_rays(o, e, h, max_range_m=lidar.max_range_m)
-            n_lidar += 1
+        for n, L in sensors.items():
+            if k % every_lidar[n] == 0:
+                o, e, h, _ = L.scan(world, T_w_ugv)
+                maps[n].integrate_rays(o, e, h, max_range_m=L.max_range_m)
+                n_lidar[n] += 1
         t1 = time.perf_counter()
         if k % every == 0:
             n_frames += 1
@@ -104,8 +128,13 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
             for kind in REGISTRATIONS:
                 T_cb = registration_pose(kind, T_cb_true, T_cb_fused if kind == "fused" else T_cb_est, imu_rp,
                                          alt_m)
-                maps[f"EVPeriscope ({kind})"].integrate_depth(d, uavcam.cam, depthcam_in_world(T_w_ugv, T_cb),
-                                                              stride=stride)
+                st = maps[f"EVPeriscope ({kind})"].integrate_depth(d, uavcam.cam, depthcam_in_world(T_w_ugv, T_cb),
+                                                                   stride=stride)
+                if observer is not None and kind == observe_map:
+                    observer({"t_s": k * dt, "T_world_uav": T_w_ugv @ T_UGV_EVCAM @ T_cb_true,
+                              "T_world_ugv": T_w_ugv, "depth": d, "camera": uavcam.cam,
+                              "T_uav_depthcam": uavcam.T_mount_cam, "map": maps[f"EVPeriscope ({kind})"],
+                              "stats": st, "T_cam_body": T_cb_true, "T_cam_body_est": T_cb})
             t3 = time.perf_counter()
             timings["camera"] += t2 - t1
             timings["periscope"] += t3 - t2
@@ -121,12 +150,21 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
         occ = m.occupied()
         n_occ = int(occ.sum())
         tp = int(np.count_nonzero(occ & truth_occ))
+        c = m.occupied_centers()
+        on_tree = world.sdf(c, grass=False, ground=False) <= half
         out[n] = {"volume_m3": n_occ * voxel_m ** 3, "occupied_voxels": n_occ,
                   "precision": tp / n_occ if n_occ else float("nan"),
+                  "tree_m3": int(on_tree.sum()) * voxel_m ** 3,
+                  "floor_m3": (tp - int(on_tree.sum())) * voxel_m ** 3,  # grass top / ground, not a tree
                   "tree_recall": float(np.count_nonzero(occ & tree_surface) / max(1, tree_surface.sum())),
                   "surface_recall": float(np.count_nonzero(occ & all_surface) / max(1, all_surface.sum()))}
     out["_meta"] = {"frames": n_frames, "lidar_scans": n_lidar, "drive_s": k * dt, "timings_s": timings,
-                    "truth_surface_voxels": int(all_surface.sum()), "tree_surface_voxels": int(tree_surface.sum())}
+                    "truth_surface_voxels": int(all_surface.sum()), "tree_surface_voxels": int(tree_surface.sum()),
+                    "lidars": {lidar_label(n): {"model": n, "beams": L.n_beams, "columns": L.n_columns,
+                                                "vfov_half_deg": L.vfov_half_deg, "max_range_m": L.max_range_m,
+                                                "rate_hz": lidar_rate_hz or L.rate_hz,
+                                                "height_m": float(L.T_ugv_lidar[2, 3])}
+                               for n, L in zip(lidars, sensors.values())}}
     out["maps"] = maps
     return out
 
@@ -145,21 +183,41 @@ def _surface(world: World, m: VoxelMap, half: float, ground: bool = True, grass:
     return out
 
 
-ORDER = ("UGV LiDAR", "UGV Camera", "EVPeriscope (fixed)", "EVPeriscope (estimated)", "EVPeriscope (fused)",
+ORDER = ("UGV Camera", "EVPeriscope (fixed)", "EVPeriscope (estimated)", "EVPeriscope (fused)",
          "EVPeriscope (estimated-6dof)", "EVPeriscope (truth)")
 
 
 def run(args) -> Report:
-    res = run_orchard(seed=args.seed, rate_hz=args.rate, voxel_m=args.voxel, speed_mps=args.speed)
+    lidars = tuple(n.strip() for n in str(args.lidar).split(",") if n.strip())
+    bad = [n for n in lidars if n not in LIDAR_MODELS]
+    if bad:
+        raise InputError(f"unknown LiDAR model {bad[0]!r}; choose from: {', '.join(LIDAR_MODELS)}")
+    feed = None
+    if args.rrd:
+        from ..viz.map_logger import MapFeed  # viz only when asked
+        from ..viz.rerun_bridge import RerunObserver
+
+        feed = MapFeed(RerunObserver(args.rrd, image_every=10),
+                       name=f"mapping orchard (periscope, {args.rrd_map} registration)")
+    try:
+        res = run_orchard(seed=args.seed, rate_hz=args.rate, voxel_m=args.voxel, speed_mps=args.speed,
+                          lidar_rate_hz=args.lidar_rate, stride=args.stride, lidars=lidars,
+                          observer=feed.observer if feed else None, observe_map=args.rrd_map)
+    finally:
+        if feed is not None:
+            feed.close()
     res.pop("maps")
     meta = res.pop("_meta")
     rep = Report(f"evperiscope eval mapping: orchard row, {args.voxel:g} m voxels")
     t = rep.table("Volume mapped (the paper's table) and accuracy against the true world",
-                  ["method", "volume_m3", "paper_m3", "precision", "tree_recall", "surface_recall"])
-    for n in ORDER:
+                  ["method", "volume_m3", "paper_m3", "tree_m3", "floor_m3", "precision", "tree_recall",
+                   "surface_recall"])
+    for n in [lidar_label(x) for x in lidars] + list(ORDER):
         r = res[n]
-        paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else n, float("nan"))
-        t.add(n, r["volume_m3"], paper, r["precision"], r["tree_recall"], r["surface_recall"])
+        paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
+                             ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
+        t.add(n, r["volume_m3"], paper, r["tree_m3"], r["floor_m3"], r["precision"], r["tree_recall"],
+              r["surface_recall"])
     cam = res["UGV Camera"]["volume_m3"]
     ratios = {k: res[f"EVPeriscope ({k})"]["volume_m3"] / cam if cam else float("nan")
               for k in ("fixed", "estimated", "fused")}
@@ -167,9 +225,17 @@ def run(args) -> Report:
                      + " (target >= 2); periscope precision: "
                      + ", ".join(f"{k} {res[f'EVPeriscope ({k})']['precision']:.3f}" for k in ratios)
                      + " (target >= 0.9)")
-    rep.notes.append(f"{meta['frames']} depth frames per camera and {meta['lidar_scans']} LiDAR sweeps over a "
-                     f"{meta['drive_s']:.1f} s drive; all maps use the UGV's true pose; the relative-pose estimate "
-                     "is a Table-I-sized noise model (not the event pipeline); the UAV tilts into 12.5 mph wind")
+    for n, L in meta["lidars"].items():
+        rep.notes.append(f"{n}: {L['beams']} channels over +-{L['vfov_half_deg']:g} deg, {L['columns']} per turn, "
+                         f"{L['max_range_m']:g} m, {L['rate_hz']:g} Hz, {L['height_m']:.2f} m above the ground "
+                         f"({meta['lidar_scans'][n]} sweeps)")
+    rep.notes.append("tree_m3 = occupied voxels touching a trunk or crown; floor_m3 = touching only the grass top / "
+                     "ground; volume - tree - floor = false positives")
+    rep.notes.append(f"{meta['frames']} depth frames per camera over a {meta['drive_s']:.1f} s drive; all maps use "
+                     "the UGV's true pose; the relative-pose estimate is a Table-I-sized noise model (not the event "
+                     "pipeline); the UAV tilts into 12.5 mph wind")
+    if args.rrd:
+        rep.notes.append(f"periscope map ({args.rrd_map}) recorded to {args.rrd}")
     rep.data = {"methods": res, "meta": meta, "ratio_periscope_over_camera": ratios,
                 "targets": {"ratio_min": 2.0, "precision_min": 0.9}}
     return rep

@@ -1,33 +1,32 @@
 """``evperiscope eval navigation``: seeded ``foliage`` runs, UGV to a waypoint behind a tree through tall grass.
 
-Per run (scene ``foliage`` with seed-jittered tree and waypoint, wind 10-15 mph):
+Scene ``foliage`` with a seed-jittered tree and waypoint, wind 10-15 mph. By default every run is the full
+closed loop (:func:`run_closed_loop`): control's ``fly`` loop (event simulator with wind, depth and VIO ->
+pipeline -> mission/PID -> UAV velocity commands, all at 200 Hz; the UGV's commanded velocity fed forward to
+the controller) with :class:`ClosedLoopDriver` as its ``ugv_driver``: the UAV's depth (5 Hz) is integrated
+into the shared voxel map with the UAV's VIO pose; the UGV localizes in that map through EVPeriscope's
+relative pose from the pipeline (``--relpose estimated``) or the tracking setpoint (``fixed``, the paper's);
+1 Hz: 2.5D grid + A*; 2 Hz: motion-primitive plan; 20 Hz: Kanayama tracker -> (v, omega) ->
+``Simulator.set_ugv_velocity`` (UGV capped at 0.35 m/s: the UAV's planar command limit is 0.5 m/s).
+``--jobs N`` runs seeds in N worker processes; ``--jsonl FILE`` keeps one JSON line per finished run and
+resumes from it.
 
-* the UAV tracks 1.5 m above the UGV's event camera; its true motion about the
-  setpoint is :class:`~evperiscope.mapping.periscope.TrackingMotion` (NOT the
-  full event-pipeline + controller closed loop, see the README);
-* its forward depth camera (5 Hz, 640 x 360) is integrated into the shared voxel
-  map with the UAV's own VIO pose (:class:`~evperiscope.mapping.periscope.VioDrift`);
-* the UGV localizes in that map through the relative pose: the tracking setpoint
-  (``--relpose fixed``, the paper) or EVPeriscope's estimate (``estimated``);
-* 1 Hz: 2.5D grid from the map + A*; 2 Hz: motion-primitive plan; 20 Hz:
-  Kanayama tracker -> (v, omega) -> unicycle UGV.
+``--uav-model`` is the fast MODEL path (:func:`run_once`): the UAV's true motion about the setpoint is
+:class:`~evperiscope.mapping.periscope.TrackingMotion` and EVPeriscope's estimate
+:class:`~evperiscope.mapping.periscope.EstimateNoise`; no events, pipeline or controller run.
 
-Success: true UGV position within 0.3 m of the waypoint before 60 s, with no
-collision (UGV footprint vs trunks, UAV vs crowns and trunks).
-
-``--closed-loop`` runs the full system instead of the UAV model: control's
-``fly`` loop (event simulator with wind, depth and VIO -> pipeline -> mission ->
-UAV velocity commands at 200 Hz) with :class:`ClosedLoopDriver` as its
-``ugv_driver``: the same map / planner / tracker, fed the simulator's depth and
-VIO and the pipeline's ``T_cam_body``, driving the simulated UGV through
-``Simulator.set_ugv_velocity`` (UGV speed capped at 0.35 m/s so the UAV, limited
-to 0.5 m/s, keeps up). About 3x slower than real time here.
+Success: true UGV position within 0.3 m of the waypoint within the time limit, with no collision (UGV
+footprint vs trunks, UAV vs crowns and trunks). Tracking RMSE (closed loop): truth ``T_cam_body`` against the
+mission target while the UGV navigates.
 """
 
 from __future__ import annotations
 
+import argparse
+
 import numpy as np
 
+from ..errors import InputError
 from ..geometry import euler_zyx_from_rot
 from ..mapping.navigator import Navigator, ugv_pose_in_map
 from ..mapping.periscope import (T_UGV_EVCAM, EstimateNoise, ImuAttitude, TrackingMotion, VioDrift, WindSpec,
@@ -45,16 +44,27 @@ MPH = 0.44704
 def add_arguments(p) -> None:
     p.add_argument("--runs", type=int, default=20, help="number of seeded runs (default 20)")
     p.add_argument("--seed", type=int, default=0, help="first seed (default 0)")
-    p.add_argument("--relpose", choices=("fixed", "estimated"), default="fixed",
-                   help="UAV-to-UGV transform used to localize the UGV (default fixed: the paper's setpoint)")
+    p.add_argument("--relpose", choices=("fixed", "estimated"), default=None,
+                   help="UAV-to-UGV transform used to localize the UGV: estimated (EVPeriscope's pose from the "
+                        "pipeline; default of the closed loop) or fixed (the tracking setpoint, the paper's; "
+                        "default with --uav-model)")
     p.add_argument("--depth-rate", type=float, default=5.0, help="depth integration rate, Hz (default 5)")
-    p.add_argument("--timeout", type=float, default=60.0, help="time limit of one run, s (default 60)")
-    p.add_argument("--closed-loop", action="store_true",
-                   help="full loop instead of the UAV model: event simulator + pipeline + mission (control's fly) "
-                        "+ map/planner/tracker driving the simulated UGV; about 3x slower than real time")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="simulated time limit of one run, s (default 60, acquisition included; "
+                        "the same with --uav-model)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes for the runs (default 1)")
+    p.add_argument("--jsonl", metavar="FILE.jsonl", default=None,
+                   help="append each finished run here as a JSON line; runs already in the file (same mode, "
+                        "relpose, seed, timeout) are read back instead of re-run (resume)")
+    p.add_argument("--no-feedforward", action="store_true",
+                   help="closed loop: UAV controller without the UGV-velocity feed-forward (PID only)")
+    p.add_argument("--uav-model", action="store_true",
+                   help="fast MODEL path instead of the closed loop: the UAV's motion about its setpoint and "
+                        "EVPeriscope's pose error are noise models (no event simulator, pipeline or controller)")
+    p.add_argument("--closed-loop", action="store_true", help=argparse.SUPPRESS)  # the default now; kept
     p.add_argument("--rrd", metavar="FILE.rrd", default=None,
                    help="record the first run (map tiles, UAV/UGV poses and trajectories, depth frustum, plans; "
-                        "with --closed-loop also every pipeline entity) to a Rerun file")
+                        "in closed loop also every pipeline entity) to a Rerun file")
 
 
 def run_once(seed: int, relpose: str = "fixed", depth_rate_hz: float = 5.0, timeout_s: float = 60.0,
@@ -130,10 +140,17 @@ class ClosedLoopDriver:
     ``depth_rate_hz``) and VIO (map frame = the VIO odom frame expressed in the world, known from the take-off
     pose), and EVPeriscope's relative pose from the pipeline (``relpose="estimated"``) or the tracking setpoint
     (``"fixed"``). It waits for the mission to reach ``tracking``, then commands the UGV at 20 Hz.
+
+    It also scores the run: the UAV's tracking error (truth ``T_cam_body`` against the mission target) while the
+    UGV navigates (from ``settle_s`` after its first command, as control's ``fly`` scores tracking, to the goal),
+    the true UGV path, and collisions (UGV footprint vs
+    trunks, UAV vs crowns and trunks). With ``control`` (a ``runtime.RunControl`` handed to ``fly``) it ends the
+    run ``hold_s`` after the goal is reached (by the UGV's own estimate) or at a collision.
     """
 
     def __init__(self, sim_world, relpose: str = "estimated", depth_rate_hz: float = 5.0,
-                 max_speed_mps: float = 0.35, map_feed=None):
+                 max_speed_mps: float = 0.35, map_feed=None, control=None, hold_s: float = 0.5,
+                 ugv_radius_m: float | None = None, settle_s: float = 3.0):
         from ..mapping.primitives import PrimitiveConfig
 
         self.world = sim_world
@@ -150,7 +167,17 @@ class ClosedLoopDriver:
         self.reached_t_us = None
         self.pose = None
         self.ugv_xy = []
+        self.nav_xy = []  # true UGV positions from the first command on
         self.map_feed = map_feed  # viz.map_logger.ClosedLoopMapFeed: map tiles / plans into frame.extra
+        self.control = control
+        self.hold_us = int(hold_s * 1e6)
+        self.settle_us = int(settle_s * 1e6)
+        self.radius_m = UgvParams().radius_m if ugv_radius_m is None else float(ugv_radius_m)
+        self.collided = None  # None or "ugv" / "uav"
+        self.err_xyz: list[np.ndarray] = []
+        self.err_yaw: list[float] = []
+        self.n_depth = 0
+        self.t_last_us = None
         self._stats = None
 
     def __call__(self, frame):
@@ -160,9 +187,29 @@ class ClosedLoopDriver:
             self.map_feed.update(frame, self.nav, self._stats)
         return out
 
+    def _score(self, frame, t_us: int) -> None:
+        ex = frame.extra or {}
+        T_wu = np.asarray(ex["T_world_ugv"])
+        T_wa = np.asarray(ex["T_world_uav"])
+        if self.world.ugv_collides(T_wu[:2, 3], self.radius_m)[0]:
+            self.collided = self.collided or "ugv"
+        if self.world.point_in_solid(T_wa[:3, 3], 0.2)[0]:
+            self.collided = self.collided or "uav"
+        if self.t0_us is None or self.reached_t_us is not None:
+            return
+        self.nav_xy.append(T_wu[:2, 3].copy())
+        T = frame.truth_T_cam_body
+        tgt = ex.get("target")
+        if T is not None and tgt is not None and frame.mission_state == "tracking" \
+                and t_us - self.t0_us >= self.settle_us:
+            T = np.asarray(T)
+            self.err_xyz.append(T[:3, 3] - np.array([tgt.x_m, tgt.y_m, tgt.z_m]))
+            self.err_yaw.append(float(np.angle(np.exp(1j * (np.arctan2(T[1, 0], T[0, 0]) - tgt.yaw_rad)))))
+
     def _step(self, frame):
         ex = frame.extra or {}
         t_us = int(frame.window.t1_us)
+        self.t_last_us = t_us
         vio = ex.get("vio")
         if vio is not None:
             T_ob = np.asarray(vio["T_odom_body"])
@@ -171,6 +218,10 @@ class ClosedLoopDriver:
                 self._T_world_odom = np.asarray(ex["T_world_uav"]) @ np.linalg.inv(T_ob)
             self._T_map_uav = self._T_world_odom @ T_ob
         self.ugv_xy.append(np.asarray(ex["T_world_ugv"])[:2, 3].copy())
+        self._score(frame, t_us)
+        if self.control is not None and (self.collided or (
+                self.reached_t_us is not None and t_us - self.reached_t_us >= self.hold_us)):
+            self.control.stop()
         if frame.mission_state != "tracking" or self._T_map_uav is None:
             return (0.0, 0.0) if self.t0_us is not None else None
         if self.t0_us is None:
@@ -179,6 +230,7 @@ class ClosedLoopDriver:
         if d is not None and t_us >= self._next_depth_us:
             self._next_depth_us = t_us + self.depth_period_us
             self._stats = self.nav.add_depth(d.image, d.cam, self._T_map_uav @ T_BODY_DEPTHCAM)
+            self.n_depth += 1
         if t_us < self._next_cmd_us:
             return self._cmd
         self._next_cmd_us = t_us + 50_000
@@ -190,7 +242,7 @@ class ClosedLoopDriver:
         else:
             T_cb = registration_pose("fixed", None, None, rp)
         self.pose = ugv_pose_in_map(self._T_map_uav, T_cb)
-        if self.nav.reached(self.pose):
+        if self.reached_t_us is not None or self.nav.reached(self.pose):
             self.reached_t_us = self.reached_t_us or t_us
             self._cmd = (0.0, 0.0)
         else:
@@ -198,14 +250,43 @@ class ClosedLoopDriver:
             self._cmd = (c.v_mps, c.omega_radps)
         return self._cmd
 
+    def metrics(self) -> dict:
+        """Scores of the run so far (see the class docstring)."""
+        e = np.array(self.err_xyz) if self.err_xyz else np.zeros((0, 3))
+        ey = np.array(self.err_yaw)
+        xy = np.array(self.nav_xy) if self.nav_xy else np.zeros((0, 2))
+        end = self.reached_t_us if self.reached_t_us is not None else self.t_last_us
+        return {
+            "reached": self.reached_t_us is not None,
+            "collided": self.collided is not None, "collision": self.collided,
+            "nav_time_s": (end - self.t0_us) * 1e-6 if self.t0_us is not None and end is not None else float("nan"),
+            "path_length_m": float(np.sum(np.hypot(*np.diff(xy, axis=0).T))) if len(xy) > 1 else 0.0,
+            "uav_tracking_rmse_m": float(np.sqrt(np.mean(np.sum(e ** 2, axis=1)))) if len(e) else float("nan"),
+            "uav_tracking_rmse_xyz_m": np.sqrt(np.mean(e ** 2, axis=0)).tolist() if len(e) else [float("nan")] * 3,
+            "uav_tracking_mean_xyz_m": e.mean(axis=0).tolist() if len(e) else [float("nan")] * 3,
+            "uav_yaw_rmse_deg": float(np.degrees(np.sqrt(np.mean(ey ** 2)))) if ey.size else float("nan"),
+            "tracking_samples": int(len(e)), "depth_frames": self.n_depth,
+            "ugv_tracking_rmse_m": (float(np.sqrt(np.mean(np.square(self.nav.tracking_errors))))
+                                    if self.nav.tracking_errors else float("nan")),
+        }
 
-def run_closed_loop(seed: int = 0, duration_s: float = 90.0, relpose: str = "estimated",
-                    rrd: str | None = None) -> dict:
-    """The full loop: simulator (events, wind, depth, VIO) + pipeline + mission (fly) + map/planner/tracker.
 
+def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "estimated",
+                    rrd: str | None = None, depth_rate_hz: float = 5.0, hold_s: float = 0.5,
+                    feedforward: bool = True) -> dict:
+    """One seeded ``foliage`` run of the full loop; returns its metrics (JSON-serialisable).
+
+    Simulator (events, wind 10-15 mph, depth, VIO) + pipeline + mission (control's ``fly``) +
+    map/planner/tracker (:class:`ClosedLoopDriver`) driving the simulated UGV. The run ends ``hold_s`` after
+    the UGV's estimate reaches the goal, at a collision, or after ``duration_s`` of simulated time.
+    ``feedforward``: the UGV's commanded (v, omega) goes to the UAV controller as feed-forward (control's
+    ``fly(ugv_feedforward=True)``); False = PID only (the UAV lags the moving UGV).
     ``rrd``: record the run (pipeline entities, map tiles, UAV / UGV trajectories, depth frustum, plans) there.
     """
+    import time
+
     from ..control.closed_loop import fly
+    from ..runtime import RunControl
 
     world = World.scene("foliage", seed=seed)
     observers, feed = [], None
@@ -214,60 +295,219 @@ def run_closed_loop(seed: int = 0, duration_s: float = 90.0, relpose: str = "est
         from ..viz.rerun_bridge import RerunObserver
 
         observers, feed = [RerunObserver(rrd, image_every=10)], ClosedLoopMapFeed()
-    drv = ClosedLoopDriver(world, relpose=relpose, map_feed=feed)
+    control = RunControl()
+    drv = ClosedLoopDriver(world, relpose=relpose, depth_rate_hz=depth_rate_hz, map_feed=feed, control=control,
+                           hold_s=hold_s)
     wind = float(np.random.default_rng(seed).uniform(10, 15)) * MPH
+    wall0 = time.perf_counter()
+    cpu0 = time.process_time()
     summary = fly("foliage", seed=seed, duration_s=duration_s, ugv_driver=drv, sim_kwargs={"wind_mps": wind},
-                  observers=observers)
+                  observers=observers, control=control, ugv_feedforward=feedforward)
     xy = np.array(drv.ugv_xy)
     goal = np.asarray(world.waypoint)
     final = float(np.hypot(*(xy[-1] - goal))) if len(xy) else float("nan")
-    collided = bool(world.ugv_collides(xy, UgvParams().radius_m).any()) if len(xy) else False
-    return {"seed": seed, "success": bool(final <= 0.3 and not collided), "final_error_m": final,
-            "collided": collided, "reached": drv.reached_t_us is not None,
-            "nav_time_s": ((drv.reached_t_us - drv.t0_us) * 1e-6) if drv.reached_t_us and drv.t0_us else None,
-            "path_length_m": float(np.sum(np.hypot(*np.diff(xy, axis=0).T))) if len(xy) > 1 else 0.0,
-            "fly": summary}
+    m = drv.metrics()
+    return {"seed": seed, "mode": "closed-loop", "relpose": relpose, "duration_s": duration_s, "feedforward": bool(feedforward),
+            "success": bool(final <= 0.3 and not m["collided"]), "final_error_m": final, **m,
+            "wind_mph": wind / MPH, "time_to_tracking_s": summary.get("time_to_tracking_s"),
+            "sim_s": summary.get("sim_s"), "wall_s": time.perf_counter() - wall0,
+            "cpu_s": time.process_time() - cpu0, "realtime_factor": summary.get("realtime_factor"),
+            "valid_pose_fraction": summary.get("valid_pose_fraction"), "track_losses": summary.get("track_losses"),
+            "final_state": summary.get("final_state"), "n_nan_commands": summary.get("n_nan_commands"),
+            "fly_tracking": summary.get("tracking")}
 
 
-def _run_closed_loop_report(args) -> Report:
-    runs = [run_closed_loop(args.seed + i, duration_s=args.timeout, relpose=args.relpose,
-                            rrd=getattr(args, "rrd", None) if i == 0 else None) for i in range(args.runs)]
-    rep = Report(f"evperiscope eval navigation --closed-loop: {args.runs} foliage runs (relpose {args.relpose})")
-    t = rep.table("Runs (simulator + pipeline + mission + map/planner/tracker)",
-                  ["seed", "success", "final_err_m", "path_m", "nav_time_s", "uav_pos_rmse_m", "uav_yaw_rmse_deg",
-                   "realtime_factor"])
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _jsonable(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        return float(o) if np.isfinite(o) else None
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, np.bool_):
+        return bool(o)
+    return o
+
+
+def _run_key(r: dict) -> tuple:
+    return (r.get("mode"), r.get("relpose"), r.get("seed"), r.get("duration_s"), r.get("feedforward", True))
+
+
+def _load_jsonl(path) -> dict:
+    """Runs already in a per-run JSONL file, by (mode, relpose, seed, duration); unreadable lines are skipped."""
+    import json
+    from pathlib import Path
+
+    out = {}
+    p = Path(path)
+    if not p.exists():
+        return out
+    for line in p.read_text().splitlines():
+        try:
+            r = json.loads(line)
+        except ValueError:
+            continue  # a line cut by an interrupted run
+        if isinstance(r, dict) and "seed" in r:
+            out[_run_key(r)] = r
+    return out
+
+
+def _closed_loop_job(kw: dict) -> dict:
+    """Worker-process entry (top level, picklable): one closed-loop run."""
+    return _jsonable(run_closed_loop(**kw))
+
+
+def _uav_model_job(kw: dict) -> dict:
+    r = run_once(kw["seed"], kw["relpose"], kw["depth_rate_hz"], kw["timeout_s"])
+    r.update(mode="uav-model", relpose=kw["relpose"], duration_s=kw["timeout_s"], feedforward=True)
+    return _jsonable(r)
+
+
+def run_many(seeds, mode: str = "closed-loop", relpose: str = "estimated", duration_s: float = 75.0,
+             depth_rate_hz: float = 5.0, jobs: int = 1, jsonl: str | None = None, rrd: str | None = None,
+             progress=None, feedforward: bool = True) -> list[dict]:
+    """Run seeds (closed loop or UAV model) in ``jobs`` worker processes; results in seed order.
+
+    ``jsonl``: every finished run is appended there as one JSON line; runs already in the file with the same
+    mode, relpose, seed and duration are read back instead of re-run (resume after an interruption).
+    ``rrd`` records the first seed (a fresh run even when the file has it). ``progress(run_dict)`` is called
+    as each run finishes.
+    """
+    import json
+
+    if mode not in ("closed-loop", "uav-model"):
+        raise InputError(f"unknown navigation mode {mode!r}")
+    seeds = [int(s) for s in seeds]
+    done = _load_jsonl(jsonl) if jsonl else {}
+    results: dict[int, dict] = {}
+    todo = []
+    for i, s in enumerate(seeds):
+        key = (mode, relpose, s, duration_s, bool(feedforward) if mode == "closed-loop" else True)
+        if key in done and not (rrd and i == 0):
+            results[s] = done[key] | {"resumed": True}
+            continue
+        if mode == "closed-loop":
+            todo.append((s, _closed_loop_job, {"seed": s, "duration_s": duration_s, "relpose": relpose,
+                                               "depth_rate_hz": depth_rate_hz, "feedforward": feedforward,
+                                               "rrd": rrd if i == 0 else None}))
+        else:
+            todo.append((s, _uav_model_job, {"seed": s, "relpose": relpose, "depth_rate_hz": depth_rate_hz,
+                                             "timeout_s": duration_s}))
+
+    def finish(s, r):
+        results[s] = r
+        if jsonl:
+            with open(jsonl, "a") as f:
+                f.write(json.dumps(r) + "\n")
+        if progress is not None:
+            progress(r)
+
+    if jobs <= 1 or len(todo) <= 1:
+        for s, fn, kw in todo:
+            finish(s, fn(kw))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(max_workers=int(jobs), mp_context=mp.get_context("spawn")) as ex:
+            futs = {ex.submit(fn, kw): s for s, fn, kw in todo}
+            for f in as_completed(futs):
+                finish(futs[f], f.result())
+    return [results[s] for s in seeds]
+
+
+def _nanmean(v):
+    v = np.array([np.nan if x is None else x for x in v], dtype=float)
+    return float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+
+
+def _pooled_rmse(runs, key):
+    """RMSE over all runs' samples (each run's RMSE weighted by its sample count)."""
+    num = den = 0.0
     for r in runs:
-        tr = r["fly"].get("tracking") or {}
-        t.add(r["seed"], "yes" if r["success"] else ("COLLISION" if r["collided"] else "no"), r["final_error_m"],
-              r["path_length_m"], r["nav_time_s"] if r["nav_time_s"] is not None else float("nan"),
-              tr.get("rmse_pos_m", float("nan")), tr.get("rmse_yaw_deg", float("nan")),
-              r["fly"].get("realtime_factor", float("nan")))
-    ok = sum(r["success"] for r in runs)
-    rep.notes.append(f"success {ok}/{len(runs)}; tracking RMSE is the fly loop's (truth T_cam_body vs the target "
-                     "while tracking); paper 0.125 m / 0.916 deg")
-    rep.data = {"runs": [{k: v for k, v in r.items() if k != "fly"} | {"tracking": r["fly"].get("tracking")}
-                         for r in runs], "success_rate": ok / len(runs) if runs else float("nan")}
+        v, n = r.get(key), r.get("tracking_samples") or 0
+        if v is not None and np.isfinite(v) and n:
+            num += v * v * n
+            den += n
+    return float(np.sqrt(num / den)) if den else float("nan")
+
+
+def _fmt(v):
+    return float("nan") if v is None else v
+
+
+def _closed_loop_report(args, runs) -> Report:
+    rep = Report(f"evperiscope eval navigation: {len(runs)} seeded foliage runs, full closed loop "
+                 f"(relpose {runs[0]['relpose'] if runs else '?'}, UGV feed-forward "
+                 f"{'on' if (runs[0].get('feedforward', True) if runs else True) else 'off'})")
+    t = rep.table("Runs (event simulator + pipeline + mission/PID at 200 Hz + map/A*/primitives/tracker)",
+                  ["seed", "success", "final_err_m", "path_m", "nav_time_s", "uav_pos_rmse_m", "uav_yaw_rmse_deg",
+                   "uav_mean_x_m", "wind_mph", "cpu_s", "realtime_factor"])
+    for r in runs:
+        t.add(r["seed"], "yes" if r["success"] else ("COLLISION " + str(r.get("collision")) if r["collided"] else
+                                                     ("no" if r.get("reached") else "timeout")),
+              _fmt(r["final_error_m"]), _fmt(r["path_length_m"]), _fmt(r["nav_time_s"]),
+              _fmt(r["uav_tracking_rmse_m"]), _fmt(r["uav_yaw_rmse_deg"]),
+              _fmt((r.get("uav_tracking_mean_xyz_m") or [None])[0]), _fmt(r.get("wind_mph")), _fmt(r.get("cpu_s")),
+              _fmt(r.get("realtime_factor")))
+    ok = [r for r in runs if r["success"]]
+    rate = len(ok) / len(runs) if runs else float("nan")
+    s = rep.table("Summary", ["success_rate", "collisions", "mean_path_m", "mean_nav_time_s", "uav_pos_rmse_m",
+                              "uav_yaw_rmse_deg", "ugv_track_rmse_m"])
+    s.add(rate, sum(bool(r["collided"]) for r in runs), _nanmean([r["path_length_m"] for r in ok]),
+          _nanmean([r["nav_time_s"] for r in ok]), _pooled_rmse(runs, "uav_tracking_rmse_m"),
+          _pooled_rmse(runs, "uav_yaw_rmse_deg"), _pooled_rmse(runs, "ugv_tracking_rmse_m"))
+    rep.notes.append(f"success {len(ok)}/{len(runs)} (target >= 95 %: true UGV within 0.3 m of the waypoint, no "
+                     "collision); UAV tracking RMSE = truth T_cam_body vs the mission target while the UGV navigates "
+                     "(3 s after the first UGV command, when tracking has settled, to the goal), pooled over runs; "
+                     "paper 0.125 m / 0.916 deg")
+    n_res = sum(bool(r.get("resumed")) for r in runs)
+    if n_res:
+        rep.notes.append(f"{n_res} run(s) read back from {args.jsonl} (resume)")
+    rep.data = {"mode": "closed-loop", "runs": runs, "success_rate": rate, "target_success_rate": 0.95}
     return rep
 
 
 def run(args) -> Report:
-    if getattr(args, "closed_loop", False):
-        return _run_closed_loop_report(args)
-    runs = []
-    for i in range(args.runs):
-        feed = None
-        if i == 0 and getattr(args, "rrd", None):
-            from ..viz.map_logger import MapFeed  # viz only when asked
-            from ..viz.rerun_bridge import RerunObserver
+    import sys
 
-            feed = MapFeed(RerunObserver(args.rrd, image_every=10), name=f"navigation foliage (seed {args.seed})")
+    model = bool(getattr(args, "uav_model", False))
+    relpose = args.relpose or ("fixed" if model else "estimated")
+    timeout = args.timeout if args.timeout is not None else 60.0
+    seeds = [args.seed + i for i in range(args.runs)]
+    if not model:
+        def progress(r):
+            print(f"eval navigation: seed {r['seed']}: {'success' if r['success'] else 'FAIL'} final "
+                  f"{_fmt(r['final_error_m']):.2f} m, nav {_fmt(r['nav_time_s']):.1f} s, tracking "
+                  f"{_fmt(r['uav_tracking_rmse_m']):.3f} m / {_fmt(r['uav_yaw_rmse_deg']):.2f} deg, "
+                  f"cpu {_fmt(r.get('cpu_s')):.0f} s", file=sys.stderr, flush=True)
+
+        runs = run_many(seeds, "closed-loop", relpose, timeout, args.depth_rate, jobs=args.jobs, jsonl=args.jsonl,
+                        rrd=args.rrd, progress=progress, feedforward=not args.no_feedforward)
+        return _closed_loop_report(args, runs)
+    if args.rrd:
+        runs = []
+        from ..viz.map_logger import MapFeed  # viz only when asked
+        from ..viz.rerun_bridge import RerunObserver
+
+        feed = MapFeed(RerunObserver(args.rrd, image_every=10), name=f"navigation foliage (seed {args.seed})")
         try:
-            runs.append(run_once(args.seed + i, args.relpose, args.depth_rate, args.timeout,
-                                 observer=feed.observer if feed else None))
+            r = run_once(args.seed, relpose, args.depth_rate, timeout, observer=feed.observer)
         finally:
-            if feed is not None:
-                feed.close()
-    rep = Report(f"evperiscope eval navigation: {args.runs} seeded foliage runs (relpose {args.relpose})")
+            feed.close()
+        runs.append(_jsonable(r | {"mode": "uav-model", "relpose": relpose, "duration_s": timeout,
+                                   "feedforward": True}))
+        runs += run_many(seeds[1:], "uav-model", relpose, timeout, args.depth_rate, jobs=args.jobs,
+                         jsonl=args.jsonl)
+    else:
+        runs = run_many(seeds, "uav-model", relpose, timeout, args.depth_rate, jobs=args.jobs, jsonl=args.jsonl)
+    runs = [{k: _fmt(v) for k, v in r.items()} for r in runs]
+    rep = Report(f"evperiscope eval navigation --uav-model: {args.runs} seeded foliage runs, UAV MODEL "
+                 f"(relpose {relpose})")
     t = rep.table("Runs", ["seed", "success", "final_err_m", "path_m", "time_s", "ugv_track_rmse_m",
                            "uav_pos_rmse_m", "uav_yaw_rmse_deg", "wind_mph"])
     for r in runs:
@@ -284,7 +524,8 @@ def run(args) -> Report:
           float(np.sqrt(np.mean([r["uav_tracking_rmse_m"] ** 2 for r in runs]))),
           float(np.sqrt(np.mean([r["uav_yaw_rmse_deg"] ** 2 for r in runs]))))
     rep.notes.append(f"success {len(ok)}/{len(runs)} (target >= 95 %); paper tracking RMSE 0.125 m / 0.916 deg")
-    rep.notes.append("UAV motion about the setpoint is a wind/tracking-error model with Table-I-sized estimate noise, "
-                     "not the event pipeline + controller closed loop; uav_*_rmse are that model's errors")
-    rep.data = {"runs": runs, "success_rate": rate, "target_success_rate": 0.95}
+    rep.notes.append("MODEL path (--uav-model): the UAV's motion about the setpoint is a wind/tracking-error model "
+                     "with Table-I-sized estimate noise, not the event pipeline + controller closed loop; "
+                     "uav_*_rmse are that model's errors")
+    rep.data = {"mode": "uav-model", "runs": runs, "success_rate": rate, "target_success_rate": 0.95}
     return rep

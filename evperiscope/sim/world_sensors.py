@@ -5,8 +5,8 @@
   with the square of depth, like stereo).
 * :class:`UgvCamera`: the UGV's forward stereo/depth camera near the ground
   (short range; tall grass blocks its view).
-* :class:`UgvLidar`: an Ouster OS0-128-like spinning LiDAR on the UGV
-  (128 beams over +-45 deg, vectorized ray casting).
+* :class:`UgvLidar`: a spinning LiDAR on the UGV (presets :data:`LIDAR_MODELS`: a VLP-16-like
+  16-channel +-15 deg 100 m unit, and the paper's OS0-128-like 128-channel +-45 deg one).
 * :class:`UgvVio`: forward-camera VIO of the UGV, degrading (drift and
   dropouts) when grass fills its view.
 * :class:`LidarOdometry`: LiDAR odometry with per-scan noise (random walk).
@@ -105,10 +105,28 @@ def ugv_camera_sensor(seed: int = 0, max_range_m: float = 8.0) -> DepthCamera:
 UGV_LIDAR_HEIGHT_M = 0.70
 T_UGV_LIDAR = make_T(np.eye(3), (0.0, 0.0, UGV_LIDAR_HEIGHT_M))
 
+LIDAR_MODELS: dict[str, dict] = {
+    "vlp16": {"n_beams": 16, "n_columns": 1800, "vfov_half_deg": 15.0, "max_range_m": 100.0, "rate_hz": 10.0,
+              "range_noise_m": 0.03},
+    "os0-128": {"n_beams": 128, "n_columns": 1024, "vfov_half_deg": 45.0, "max_range_m": 40.0, "rate_hz": 10.0,
+                "range_noise_m": 0.015},
+}
+"""Spinning-LiDAR presets for :meth:`UgvLidar.model`.
+
+* ``vlp16``: a typical ground-robot LiDAR (Velodyne VLP-16-like): 16 channels 2 deg apart over +-15 deg,
+  0.2 deg azimuth steps (1800 per turn) at 10 Hz, 100 m range, 3 cm range noise.
+* ``os0-128``: the paper's UGV LiDAR (Ouster OS0-128-like): 128 channels over +-45 deg, 1024 per turn,
+  10 Hz, 40 m (its range on dark foliage), 1.5 cm.
+"""
+
 
 @dataclass
 class UgvLidar:
-    """A spinning LiDAR like an Ouster OS0-128: ``n_beams`` over +-``vfov_half_deg``, ``n_columns`` per turn."""
+    """A spinning LiDAR: ``n_beams`` evenly spread over +-``vfov_half_deg``, ``n_columns`` per turn.
+
+    The defaults are the OS0-128-like preset; :meth:`model` builds a named preset (:data:`LIDAR_MODELS`).
+    A sweep is cast at one instant (at 10 Hz and < 1 m/s the robot moves < 0.1 m, one voxel, per turn).
+    """
 
     n_beams: int = 128
     n_columns: int = 1024
@@ -117,11 +135,27 @@ class UgvLidar:
     range_noise_m: float = 0.015
     T_ugv_lidar: np.ndarray = None  # type: ignore[assignment]
     seed: int = 0
+    rate_hz: float = 10.0
+    name: str = "os0-128"
+
+    @classmethod
+    def model(cls, name: str, seed: int = 0, height_m: float = UGV_LIDAR_HEIGHT_M) -> "UgvLidar":
+        """A preset of :data:`LIDAR_MODELS`, mounted level ``height_m`` above the UGV base."""
+        from ..errors import InputError
+
+        if name not in LIDAR_MODELS:
+            raise InputError(f"unknown LiDAR model {name!r}; choose from: {', '.join(LIDAR_MODELS)}")
+        return cls(**LIDAR_MODELS[name], T_ugv_lidar=make_T(np.eye(3), (0.0, 0.0, float(height_m))), seed=seed,
+                   name=name)
+
+    @property
+    def elevations_deg(self) -> np.ndarray:
+        return np.linspace(-self.vfov_half_deg, self.vfov_half_deg, self.n_beams)
 
     def __post_init__(self) -> None:
         if self.T_ugv_lidar is None:
             self.T_ugv_lidar = T_UGV_LIDAR.copy()
-        el = np.radians(np.linspace(-self.vfov_half_deg, self.vfov_half_deg, self.n_beams))
+        el = np.radians(self.elevations_deg)
         az = np.linspace(-np.pi, np.pi, self.n_columns, endpoint=False)
         E, A = np.meshgrid(el, az, indexing="ij")
         self.dirs_lidar = np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], axis=-1).reshape(-1, 3)
