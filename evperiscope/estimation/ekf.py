@@ -24,7 +24,7 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from numba import njit
 
-from ..geometry import euler_zyx_from_rot, make_T, rot_from_euler_zyx, wrap_angle
+from ..geometry import euler_zyx_from_rot, wrap_angle
 
 DT_NOMINAL_S = 0.005
 
@@ -34,18 +34,58 @@ def _rot_and_derivs(roll, pitch, yaw):
     cr, sr = np.cos(roll), np.sin(roll)
     cp, sp = np.cos(pitch), np.sin(pitch)
     cy, sy = np.cos(yaw), np.sin(yaw)
-    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    dRx = np.array([[0.0, 0.0, 0.0], [0.0, -sr, -cr], [0.0, cr, -sr]])
-    dRy = np.array([[-sp, 0.0, cp], [0.0, 0.0, 0.0], [-cp, 0.0, -sp]])
-    dRz = np.array([[-sy, -cy, 0.0], [cy, -sy, 0.0], [0.0, 0.0, 0.0]])
-    RzRy = Rz @ Ry
-    R = RzRy @ Rx
-    d_roll = RzRy @ dRx
-    d_pitch = Rz @ dRy @ Rx
-    d_yaw = dRz @ Ry @ Rx
+    # (nested-list np.array literals cost ~1.5 us each in numba: fill zero arrays instead)
+    Rx = np.zeros((3, 3))
+    Rx[0, 0], Rx[1, 1], Rx[1, 2], Rx[2, 1], Rx[2, 2] = 1.0, cr, -sr, sr, cr
+    Ry = np.zeros((3, 3))
+    Ry[0, 0], Ry[0, 2], Ry[1, 1], Ry[2, 0], Ry[2, 2] = cp, sp, 1.0, -sp, cp
+    Rz = np.zeros((3, 3))
+    Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1], Rz[2, 2] = cy, -sy, sy, cy, 1.0
+    dRx = np.zeros((3, 3))
+    dRx[1, 1], dRx[1, 2], dRx[2, 1], dRx[2, 2] = -sr, -cr, cr, -sr
+    dRy = np.zeros((3, 3))
+    dRy[0, 0], dRy[0, 2], dRy[2, 0], dRy[2, 2] = -sp, cp, -cp, -sp
+    dRz = np.zeros((3, 3))
+    dRz[0, 0], dRz[0, 1], dRz[1, 0], dRz[1, 1] = -sy, -cy, cy, -sy
+    RzRy = _mm3(Rz, Ry)
+    R = _mm3(RzRy, Rx)
+    d_roll = _mm3(RzRy, dRx)
+    d_pitch = _mm3(_mm3(Rz, dRy), Rx)
+    d_yaw = _mm3(_mm3(dRz, Ry), Rx)
     return R, d_roll, d_pitch, d_yaw
+
+
+@njit(cache=True, nogil=True)
+def _mm3(A, B):
+    """3x3 product in plain loops (numba's ``@`` calls BLAS: ~1 us of overhead per 3x3 product)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@njit(cache=True, nogil=True)
+def _inv3(M):
+    """(det, inverse) of a 3x3 matrix by cofactors (inverse undefined when det == 0)."""
+    c00 = M[1, 1] * M[2, 2] - M[1, 2] * M[2, 1]
+    c01 = M[1, 2] * M[2, 0] - M[1, 0] * M[2, 2]
+    c02 = M[1, 0] * M[2, 1] - M[1, 1] * M[2, 0]
+    det = M[0, 0] * c00 + M[0, 1] * c01 + M[0, 2] * c02
+    Mi = np.empty((3, 3))
+    if det == 0.0:
+        return det, Mi
+    idet = 1.0 / det
+    Mi[0, 0] = c00 * idet
+    Mi[1, 0] = c01 * idet
+    Mi[2, 0] = c02 * idet
+    Mi[0, 1] = (M[0, 2] * M[2, 1] - M[0, 1] * M[2, 2]) * idet
+    Mi[1, 1] = (M[0, 0] * M[2, 2] - M[0, 2] * M[2, 0]) * idet
+    Mi[2, 1] = (M[0, 1] * M[2, 0] - M[0, 0] * M[2, 1]) * idet
+    Mi[0, 2] = (M[0, 1] * M[1, 2] - M[0, 2] * M[1, 1]) * idet
+    Mi[1, 2] = (M[0, 2] * M[1, 0] - M[0, 0] * M[1, 2]) * idet
+    Mi[2, 2] = (M[0, 0] * M[1, 1] - M[0, 1] * M[1, 0]) * idet
+    return det, Mi
 
 
 @njit(cache=True, nogil=True)
@@ -113,10 +153,9 @@ def _ellipse_offsets(x, B, sel, radius, fx, fy, cx, cy):
         M[0, 0], M[1, 0], M[2, 0] = R[0, 0], R[1, 0], R[2, 0]
         M[0, 1], M[1, 1], M[2, 1] = R[0, 1], R[1, 1], R[2, 1]
         M[0, 2], M[1, 2], M[2, 2] = C0, C1, C2
-        det = np.linalg.det(M)
+        det, Mi = _inv3(M)
         if not (abs(det) > 1e-12):
             continue
-        Mi = np.linalg.inv(M)
         # Q' = Mi^T diag(1, 1, -r^2) Mi
         Qp = np.zeros((3, 3))
         for i in range(3):
@@ -164,7 +203,7 @@ def _disc_hx_jac(x, B, sel, fx, fy, cx, cy, radius):
 
 @njit(cache=True, nogil=True)
 def _predict(x, P, dt, q_pose, q_vel):
-    """In place: x <- F x, P <- F P F^T + Q (constant velocity)."""
+    """In place: x <- F x, P <- F P F^T + Q (constant velocity), angles wrapped."""
     for i in range(6):
         x[i] += dt * x[i + 6]
     # F = [[I, dt I], [0, I]]
@@ -184,6 +223,8 @@ def _predict(x, P, dt, q_pose, q_vel):
     for i in range(6):
         P[i, i] += q_pose
         P[i + 6, i + 6] += q_vel
+    for i in range(3, 6):  # wrap_angle, in place
+        x[i] = (x[i] + np.pi) % (2 * np.pi) - np.pi
 
 
 @njit(cache=True, nogil=True)
@@ -312,8 +353,20 @@ def state_from_T(T: np.ndarray) -> np.ndarray:
     return x
 
 
+@njit(cache=True, nogil=True)
+def _T_from_x(x):
+    R = _rot_and_derivs(x[3], x[4], x[5])[0]
+    T = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            T[i, j] = R[i, j]
+        T[i, 3] = x[i]
+    return T
+
+
 def T_from_state(x: np.ndarray) -> np.ndarray:
-    return make_T(rot_from_euler_zyx(x[3], x[4], x[5]), x[:3])
+    """``T_cam_body`` of a state (compiled; equals ``make_T(rot_from_euler_zyx(roll, pitch, yaw), p)``)."""
+    return _T_from_x(np.ascontiguousarray(x, dtype=np.float64).ravel())
 
 
 class PoseEKF:
@@ -376,7 +429,7 @@ class PoseEKF:
             self.kf.F = F
             self.kf.Q = np.diag([self.q_pose * s] * 6 + [self.q_vel * s] * 6)
             self.kf.predict()
-        self.kf.x[3:6] = wrap_angle(self.kf.x[3:6])
+            self.kf.x[3:6] = wrap_angle(self.kf.x[3:6])
 
     def predicted(self, sel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Predicted pixels (m, 2) and innovation covariances (m, 2, 2) of rotors ``sel``."""
