@@ -125,9 +125,11 @@ def test_blade_intervals_closed_form_matches_brute_force():
     t0 = np.empty(m * 24)
     t1 = np.empty(m * 24)
     lv = np.empty(m * 24)
+    start = np.empty(m, np.int64)
     a, b = -200.0, 4800.0
     _blade_intervals(phi, w_eff, which, theta0, spin, omega, tref, np.zeros(1), np.full(m, -3.0), np.full(m, -3.0),
-                     np.pi, a, b, False, 0.0, 0.5, n_iv, t0, t1, lv)
+                     np.pi, a, b, False, 0.0, 0.5, n_iv, t0, t1, lv, start)
+    assert start[0] == 0 and np.array_equal(start[1:], np.cumsum(n_iv)[:-1])  # compact layout
     ts = np.linspace(a + 0.05, b - 0.05, 20001)
     for q in range(0, m, 7):
         ang = theta0[0] + spin[0] * omega[0] * ts  # blade 0; blade 1 is pi away
@@ -135,7 +137,7 @@ def test_blade_intervals_closed_form_matches_brute_force():
         covered_bf = d < w_eff[q]
         covered = np.zeros_like(covered_bf)
         for j in range(n_iv[q]):
-            covered |= (ts >= t0[q * 24 + j]) & (ts < t1[q * 24 + j])
+            covered |= (ts >= t0[start[q] + j]) & (ts < t1[start[q] + j])
         assert np.mean(covered != covered_bf) < 1e-3
 
 
@@ -148,7 +150,7 @@ def test_led_pwm_splits_intervals():
     # a slow blade so that one pass spans several PWM periods (1 kHz, 50 %)
     _blade_intervals(np.array([0.5]), np.array([0.3]), np.zeros(1, np.int32), np.array([0.0]), np.array([1.0]),
                      np.array([1e-4]), np.array([0.0]), np.zeros(1), np.array([-5.0]), np.array([1.0]),
-                     np.pi, 0.0, 8000.0, True, 1000.0, 0.5, n_iv, t0, t1, lv)
+                     np.pi, 0.0, 8000.0, True, 1000.0, 0.5, n_iv, t0, t1, lv, np.empty(1, np.int64))
     levels = lv[:n_iv[0]]
     assert n_iv[0] >= 5 and set(np.unique(levels)) == {-5.0, 1.0}
     on = levels == 1.0

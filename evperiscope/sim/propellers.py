@@ -198,8 +198,8 @@ def rotor_overrides(cam, rays: np.ndarray, rotors: list[Rotor], S1: np.ndarray, 
     r = np.concatenate([p[2] for p in parts])
     phi = np.concatenate([p[3] for p in parts])
     which = np.concatenate([p[4] for p in parts])
-    if len(parts) > 1:  # a pixel seen through two discs: the nearer one wins
-        keep = _nearest_unique(idx, rng_m)
+    if len(parts) > 1 and _boxes_overlap([boxes[k] for k in range(len(rotors)) if boxes[k] is not None]):
+        keep = _nearest_unique(idx, rng_m)  # a pixel seen through two discs: the nearer one wins
         if not keep.all():
             idx, r, phi, rng_m, which = idx[keep], r[keep], phi[keep], rng_m[keep], which[keep]
     n_rot = len(rotors)
@@ -233,22 +233,36 @@ def rotor_overrides(cam, rays: np.ndarray, rotors: list[Rotor], S1: np.ndarray, 
     pwm_T = 1e6 / pp.led_pwm_hz if pp.led_pwm_hz > 0 else 0.0
     m = idx.shape[0]
     n_iv = np.zeros(m, np.int32)
-    iv_t0 = np.empty(m * MAX_IV)
+    iv_start = np.empty(m, np.int64)
+    iv_t0 = np.empty(m * MAX_IV)  # written compactly (iv_start): only the used pages are ever touched
     iv_t1 = np.empty(m * MAX_IV)
     iv_lv = np.empty(m * MAX_IV)
     _blade_intervals(phi, w_eff, which, theta0, spin, omega, tref, pwm_phase, lv_blade, lv_on, period, a_rel, b_rel,
-                     led_any, pwm_T, pp.led_duty, n_iv, iv_t0, iv_t1, iv_lv)
-    iv_start = (np.arange(m, dtype=np.int64) * MAX_IV)
+                     led_any, pwm_T, pp.led_duty, n_iv, iv_t0, iv_t1, iv_lv, iv_start)
     return idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv
+
+
+def _boxes_overlap(boxes) -> bool:
+    """Whether any two half-open pixel boxes (u0, v0, u1, v1) intersect (else no pixel is in two discs)."""
+    for i in range(len(boxes)):
+        a = boxes[i]
+        for j in range(i + 1, len(boxes)):
+            b = boxes[j]
+            if a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]:
+                return True
+    return False
 
 
 @njit(cache=True)
 def _blade_intervals(phi, w_eff, which, theta0, spin, omega, tref, pwm_phase, lv_blade, lv_on, period, a, b,
-                     led, pwm_T, duty, n_iv, iv_t0, iv_t1, iv_lv):
+                     led, pwm_T, duty, n_iv, iv_t0, iv_t1, iv_lv, iv_start):
+    """Intervals of pixel q at iv_*[iv_start[q] : iv_start[q] + n_iv[q]] (compact, at most 24 per pixel)."""
+    base = 0
     for q in range(phi.shape[0]):
+        base += n_iv[q - 1] if q > 0 else 0
+        iv_start[q] = base
         k = which[q]
         om = omega[k]
-        base = q * 24
         cnt = 0
         if om <= 1e-12:
             n_iv[q] = 0

@@ -122,6 +122,8 @@ class EventSensor:
         self.hot_rate_hz = np.exp(self.rng.uniform(np.log(lo), np.log(hi), n_hot)) if n_hot else np.zeros(0)
         self.hot_pol = self.rng.integers(0, 2, n_hot).astype(np.int8)
         self.stamp = np.zeros(n, dtype=np.int64)
+        self._occ = self._polbm = self._summ = np.zeros(0, np.uint64)  # readout bitmaps, kept all zero
+        self._o_i, self._o_t, self._o_p = np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int8)
         self.window_index = 0
         self.initialized = False
         self.last_tick = None  # float64 rel time of the last tick read out
@@ -246,66 +248,64 @@ class EventSensor:
         n_ticks = ticks_rel.shape[0]
         if n_ticks == 0:
             return empty_events(0)
-        out_chunks_idx, out_chunks_tick, out_chunks_pol = [], [], []
-        if prop is not None and prop[0].shape[0]:
-            idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv = prop
-            cap = int(idx.shape[0]) * (n_ticks + 1) + 64
-            o_i = np.empty(cap, np.int64)
-            o_t = np.empty(cap, np.int32)
-            o_p = np.empty(cap, np.int8)
-            n = _scan_override(idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv, S0, S1, a_rel, b_rel, ticks_rel,
-                               self.l_ref, self.c_on, self.c_off, self.t_ready, self.params.refractory_us,
-                               self.stamp, wid, o_i, o_t, o_p, self.leak_per_us)
-            out_chunks_idx.append(o_i[:n]); out_chunks_tick.append(o_t[:n]); out_chunks_pol.append(o_p[:n])
         refr = self.params.refractory_us
+        n_ov = int(prop[0].shape[0]) if prop is not None else 0
+        cap1 = n_ov * (n_ticks + 1) + 64 if n_ov else 0
+        cap2 = (S0.shape[0] if scan is None else scan.shape[0]) * (n_ticks + 1) + 1024
+        o_i, o_t, o_p = self._buffers(cap1 + cap2)
+        n1 = 0
+        if n_ov:
+            idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv = prop
+            n1 = _scan_override(idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv, S0, S1, a_rel, b_rel, ticks_rel,
+                                self.l_ref, self.c_on, self.c_off, self.t_ready, refr,
+                                self.stamp, wid, o_i[:cap1], o_t[:cap1], o_p[:cap1], self.leak_per_us)
         if scan is None:
-            cap2 = S0.shape[0] * (n_ticks + 1) + 1024
-            o_i = np.empty(cap2, np.int64)
-            o_t = np.empty(cap2, np.int32)
-            o_p = np.empty(cap2, np.int8)
-            n = _scan_slow(S0, S1, a_rel, b_rel, ticks_rel, self.l_ref, self.c_on, self.c_off, self.t_ready,
-                           refr, self.stamp, wid, o_i, o_t, o_p, cap2, self.leak_per_us)
+            n2 = _scan_slow(S0, S1, a_rel, b_rel, ticks_rel, self.l_ref, self.c_on, self.c_off, self.t_ready,
+                            refr, self.stamp, wid, o_i[n1:], o_t[n1:], o_p[n1:], cap2, self.leak_per_us)
         else:
-            cap2 = scan.shape[0] * (n_ticks + 1) + 1024
-            o_i = np.empty(cap2, np.int64)
-            o_t = np.empty(cap2, np.int32)
-            o_p = np.empty(cap2, np.int8)
-            n = _scan_list(scan, S0, S1, a_rel, b_rel, ticks_rel, self.l_ref, self.c_on, self.c_off, self.t_ready,
-                           refr, self.stamp, wid, o_i, o_t, o_p, cap2, self.leak_per_us)
-        if n < 0:
+            n2 = _scan_list(scan, S0, S1, a_rel, b_rel, ticks_rel, self.l_ref, self.c_on, self.c_off, self.t_ready,
+                            refr, self.stamp, wid, o_i[n1:], o_t[n1:], o_p[n1:], cap2, self.leak_per_us)
+        if n2 < 0:
             raise RuntimeError("slow scan overflow")  # pragma: no cover
-        out_chunks_idx.append(o_i[:n]); out_chunks_tick.append(o_t[:n]); out_chunks_pol.append(o_p[:n])
-        # noise
+        n_scene = n1 + n2
         ni, nt, npol = self._noise(b_rel - a_rel, n_ticks)
-        out_chunks_idx.append(ni); out_chunks_tick.append(nt); out_chunks_pol.append(npol)
-        pix = np.concatenate(out_chunks_idx)
-        tick = np.concatenate(out_chunks_tick).astype(np.int64)
-        pol = np.concatenate(out_chunks_pol)
-        if pix.shape[0] == 0:
+        n_all = n_scene + ni.shape[0]
+        if n_all == 0:
             return empty_events(0)
         # at most one event per pixel per readout frame: first source wins (scene before noise);
-        # order by (tick, row, col) like a row-scanning readout (stable radix sort, O(n))
-        key = tick * (self.width * self.height) + pix
-        first = _sort_unique(key)
-        pix, tick, pol = pix[first], tick[first], pol[first]
+        # order by (tick, row, col) like a row-scanning readout: one bit per (frame, pixel) and one summary
+        # bit per non-zero bitmap word, so the cost is O(events + frames * W * H / 4096), no sort
+        wpr = -(-(-(-(self.width * self.height) // 64)) // 64) * 64  # words per frame, a multiple of 64
+        if self._occ.shape[0] < n_ticks * wpr:
+            self._occ = np.zeros(n_ticks * wpr, np.uint64)
+            self._polbm = np.zeros(n_ticks * wpr, np.uint64)
+            self._summ = np.zeros(n_ticks * wpr // 64, np.uint64)
+        counts = np.zeros(n_ticks, np.int64)
+        m = _bitmap_insert(o_i, o_t, o_p, n_scene, ni, nt, npol, wpr, self._occ, self._polbm, self._summ, counts)
+        ev = np.empty(m, dtype=EVENT_DTYPE)
+        _bitmap_extract(self._occ, self._polbm, self._summ, wpr, n_ticks, self.width, ticks_rel, self.origin_us,
+                        ev["x"], ev["y"], ev["t"], ev["p"])
         # bus-rate cap per readout frame
         cap_frame = self.params.bus_rate_mevps * 1e6 * self.params.readout_period_us * 1e-6
-        counts = np.bincount(tick, minlength=n_ticks)
         if counts.max(initial=0) > cap_frame:
-            keep = np.ones(pix.shape[0], bool)
+            keep = np.ones(m, bool)
             starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
             for k in np.flatnonzero(counts > cap_frame):
                 c = int(counts[k])
                 drop = self.rng.choice(c, size=c - int(cap_frame), replace=False)
                 keep[starts[k] + drop] = False
             self.dropped += int((~keep).sum())
-            pix, tick, pol = pix[keep], tick[keep], pol[keep]
-        ev = np.empty(pix.shape[0], dtype=EVENT_DTYPE)
-        ev["x"] = pix % self.width
-        ev["y"] = pix // self.width
-        ev["t"] = ticks_rel[tick].astype(np.int64) + self.origin_us
-        ev["p"] = pol
+            ev = ev[keep]
         return ev
+
+    def _buffers(self, n: int):
+        """Reused (pixel, tick, polarity) output buffers of at least ``n`` entries (no page faults per window)."""
+        if self._o_i.shape[0] < n:
+            m = int(n * 1.25) + 1024
+            self._o_i = np.empty(m, np.int64)
+            self._o_t = np.empty(m, np.int32)
+            self._o_p = np.empty(m, np.int8)
+        return self._o_i, self._o_t, self._o_p
 
     def _noise(self, dt_us: float, n_ticks: int):
         p = self.params
@@ -399,11 +399,28 @@ def _scan_ramp_pixel(p, S0, S1, a, b, ticks, lref, con, coff, t_ready, refr, o_i
     return n
 
 
+@njit(cache=True, inline="always")
+def _ramp_quiet(p, S0, S1, a, b, lref, con, coff, leak):
+    """True when pixel p's ramp cannot reach a threshold in (a, b] (the test of :func:`_scan_ramp_pixel`).
+
+    Done in the scan loops before the call: the whole per-pixel walk stays out of the hot loop,
+    which is memory bound (about 4x faster on sparse scans)."""
+    lk = np.float64(leak[p])
+    s0 = np.float64(S0[p]) + lk * a
+    s1 = np.float64(S1[p]) + lk * b
+    lr = np.float64(lref[p])
+    mx = s0 if s0 > s1 else s1
+    mn = s0 if s0 < s1 else s1
+    return mx - lr < np.float64(con[p]) and mn - lr > -np.float64(coff[p])
+
+
 @njit(cache=True)
 def _scan_slow(S0, S1, a, b, ticks, lref, con, coff, t_ready, refr, stamp, wid, o_i, o_t, o_p, cap, leak):
     n = 0
     for p in range(S0.shape[0]):
         if stamp[p] == wid:
+            continue
+        if _ramp_quiet(p, S0, S1, a, b, lref, con, coff, leak):
             continue
         n = _scan_ramp_pixel(p, S0, S1, a, b, ticks, lref, con, coff, t_ready, refr, o_i, o_t, o_p, n, cap, leak)
         if n < 0:
@@ -419,6 +436,8 @@ def _scan_list(idx, S0, S1, a, b, ticks, lref, con, coff, t_ready, refr, stamp, 
         if stamp[p] == wid:
             continue
         stamp[p] = wid
+        if _ramp_quiet(p, S0, S1, a, b, lref, con, coff, leak):
+            continue
         n = _scan_ramp_pixel(p, S0, S1, a, b, ticks, lref, con, coff, t_ready, refr, o_i, o_t, o_p, n, cap, leak)
         if n < 0:
             return -1
@@ -534,38 +553,76 @@ def fill_prev(idx, valid, wid_prev, K0, K1, w, out):
             out[p] = K0[p] + (K1[p] - K0[p]) * w
 
 
+_DEBRUIJN64 = np.uint64(0x03F79D71B4CB0A89)
+_DEBRUIJN_IDX = np.zeros(64, np.int64)
+for _i in range(64):
+    _DEBRUIJN_IDX[int(((1 << _i) * 0x03F79D71B4CB0A89) % (1 << 64)) >> 58] = _i
+del _i
+
+
 @njit(cache=True)
-def _sort_unique(key):
-    """Indices that sort non-negative int64 ``key`` stably, keeping the first of equal keys (LSD radix)."""
-    n = key.shape[0]
-    idx = np.arange(n)
-    tmp = np.empty(n, np.int64)
-    mx = 0
-    for i in range(n):
-        if key[i] > mx:
-            mx = key[i]
-    shift = 0
-    while True:
-        cnt = np.zeros(4097, np.int64)
-        for i in range(n):
-            cnt[((key[idx[i]] >> shift) & 4095) + 1] += 1
-        for d in range(4096):
-            cnt[d + 1] += cnt[d]
-        for i in range(n):
-            d = (key[idx[i]] >> shift) & 4095
-            tmp[cnt[d]] = idx[i]
-            cnt[d] += 1
-        idx, tmp = tmp, idx
-        shift += 12
-        if (mx >> shift) == 0:
-            break
-    out = np.empty(n, np.int64)
+def _bitmap_insert(s_pix, s_tick, s_pol, n_scene, z_pix, z_tick, z_pol, wpr, occ, polbm, summ, counts):
+    """Set one bit per unique (tick, pixel) in ``occ`` (rows of ``wpr`` words per readout frame) and its
+    polarity in ``polbm`` (``summ``: one bit per non-zero word); sources in priority order (the scene's ``n_scene`` entries, then the noise):
+    the first event of a (tick, pixel) wins. Counts per tick into ``counts``; returns the number kept."""
     m = 0
-    last = -1
-    for i in range(n):
-        k = key[idx[i]]
-        if k != last:
-            out[m] = idx[i]
+    for src in range(2):
+        n = n_scene if src == 0 else z_pix.shape[0]
+        for i in range(n):
+            if src == 0:
+                p = s_pix[i]
+                k = np.int64(s_tick[i])
+                pol = s_pol[i]
+            else:
+                p = z_pix[i]
+                k = np.int64(z_tick[i])
+                pol = z_pol[i]
+            w = k * wpr + (p >> 6)
+            bit = np.uint64(1) << np.uint64(p & 63)
+            if occ[w] & bit:
+                continue
+            if occ[w] == 0:
+                summ[w >> 6] |= np.uint64(1) << np.uint64(w & 63)
+            occ[w] |= bit
+            if pol:
+                polbm[w] |= bit
+            counts[k] += 1
             m += 1
-            last = k
-    return out[:m]
+    return m
+
+
+@njit(cache=True)
+def _bitmap_extract(occ, polbm, summ, wpr, n_ticks, width, ticks_rel, origin_us, ex, ey, et, ep):
+    """Events in (tick, pixel) order from the bitmaps of :func:`_bitmap_insert`, which are zeroed again."""
+    i = 0
+    for k in range(n_ticks):
+        t = np.int64(ticks_rel[k]) + origin_us
+        base = k * wpr
+        y = 0
+        row_end = width
+        for sj in range(wpr // 64):
+            sw = summ[base // 64 + sj]
+            if sw == 0:
+                continue
+            summ[base // 64 + sj] = 0
+            while sw != 0:
+                slow = sw & (~sw + np.uint64(1))
+                j = sj * 64 + _DEBRUIJN_IDX[(slow * _DEBRUIJN64) >> np.uint64(58)]
+                sw ^= slow
+                w = occ[base + j]
+                pw = polbm[base + j]
+                occ[base + j] = 0
+                polbm[base + j] = 0
+                while w != 0:
+                    low = w & (~w + np.uint64(1))
+                    p = j * 64 + _DEBRUIJN_IDX[(low * _DEBRUIJN64) >> np.uint64(58)]
+                    while p >= row_end:
+                        y += 1
+                        row_end += width
+                    ex[i] = p - (row_end - width)
+                    ey[i] = y
+                    et[i] = t
+                    ep[i] = 1 if (pw & low) != 0 else 0
+                    i += 1
+                    w ^= low
+    return i
