@@ -356,6 +356,18 @@ def _load_jsonl(path) -> dict:
     return out
 
 
+def _end_line(path) -> None:
+    """Terminate a last line cut by an interrupted run, so the next append starts a line of its own."""
+    from pathlib import Path
+
+    p = Path(path)
+    if p.exists() and p.stat().st_size:
+        with open(p, "rb+") as f:
+            f.seek(-1, 2)
+            if f.read(1) != b"\n":
+                f.write(b"\n")
+
+
 def _closed_loop_job(kw: dict) -> dict:
     """Worker-process entry (top level, picklable): one closed-loop run."""
     return _jsonable(run_closed_loop(**kw))
@@ -383,6 +395,8 @@ def run_many(seeds, mode: str = "closed-loop", relpose: str = "estimated", durat
         raise InputError(f"unknown navigation mode {mode!r}")
     seeds = [int(s) for s in seeds]
     done = _load_jsonl(jsonl) if jsonl else {}
+    if jsonl:
+        _end_line(jsonl)
     results: dict[int, dict] = {}
     todo = []
     for i, s in enumerate(seeds):
