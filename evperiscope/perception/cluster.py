@@ -204,11 +204,15 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c
     bx = np.empty(n, np.float64)
     by = np.empty(n, np.float64)
     bl = np.empty(n, np.int64)
+    be = np.empty(n, np.bool_)
     nb = 0
     for i in range(n):
         u = pts[i, 0] - x0
         v = pts[i, 1] - y0
-        if not (u <= 0 or v <= 0 or u >= w - 1 or v >= h - 1):
+        # the box keeps a background margin around the mask, so a mask pixel on its edge lies on
+        # the image border: the disc goes on beyond it, that edge is no rim
+        at_edge = u <= 0 or v <= 0 or u >= w - 1 or v >= h - 1
+        if not at_edge:
             if roi[v, u - 1] != 0 and roi[v, u + 1] != 0 and roi[v - 1, u] != 0 and roi[v + 1, u] != 0:
                 continue
         px = np.float64(pts[i, 0])
@@ -227,11 +231,13 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c
         bx[nb] = px
         by[nb] = py
         bl[nb] = bc
+        be[nb] = at_edge
         nb += 1
     two_pi = 2.0 * np.pi
     hx = np.empty(n_bins)
     hy = np.empty(n_bins)
     hd = np.empty(n_bins)
+    hb = np.empty(n_bins, np.bool_)
     for c in range(k):
         out_c[c, 0] = np.nan
         out_c[c, 1] = np.nan
@@ -245,6 +251,7 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c
         # the outer envelope: in each angular bin around the centroid, the farthest boundary pixel
         for j in range(n_bins):
             hd[j] = -1.0
+            hb[j] = False
         m = 0
         for i in range(nb):
             if bl[i] != c:
@@ -256,6 +263,9 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c
             j = int((np.arctan2(dy, dx) + np.pi) / two_pi * n_bins)
             if j >= n_bins:
                 j = n_bins - 1
+            if be[i]:
+                hb[j] = True  # the image border cuts the disc in this direction
+                continue
             if d > hd[j]:
                 hd[j] = d
                 hx[j] = bx[i]
@@ -264,7 +274,7 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c
         ey = np.empty(n_bins)
         ne = 0
         for j in range(n_bins):
-            if hd[j] >= 0:
+            if hd[j] >= 0 and not hb[j]:
                 ex[ne] = hx[j]
                 ey[ne] = hy[j]
                 ne += 1
@@ -311,7 +321,7 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c
             used = 0
             for i in range(nb):
                 s_ = False
-                if bl[i] == c:
+                if bl[i] == c and not be[i]:
                     e = np.sqrt((bx[i] - cx) ** 2 + (by[i] - cy) ** 2) - r
                     s_ = abs(e) <= tau
                 sel[i] = s_
