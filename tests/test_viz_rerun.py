@@ -100,17 +100,26 @@ def test_images_decode_with_the_right_shape(synthetic_rrd):
     np.testing.assert_array_equal(m > 0, frames[5].result.mask > 0)  # lossless 1-bit PNG
 
 
+def _style(ents, ent: str, row: dict, comp: str):
+    """A component of a row, else the entity's static value (styles are logged once, static)."""
+    return row[comp] if row.get(comp) is not None else ents[ent]["static"].get(comp)
+
+
 def test_overlay_colours_and_geometry(synthetic_rrd):
     _, frames, cam, ents = synthetic_rrd
     c = ents[P.CENTROIDS]["rows"][10]
-    assert c["Points2D:colors"] == [rgba(P.BLUE)]
+    assert _style(ents, P.CENTROIDS, c, "Points2D:colors") == [rgba(P.BLUE)]
+    assert c["window"] == 10
     np.testing.assert_allclose(np.array(c["Points2D:positions"]), frames[10].result.raw_centroids, atol=1e-3)
     g = ents[P.REPROJECTED]["rows"][10]
-    assert g["Points2D:colors"] == [rgba(P.GREEN)]
+    assert _style(ents, P.REPROJECTED, g, "Points2D:colors") == [rgba(P.GREEN)]
     assert g["Points2D:labels"] == ["FL", "FR", "RR", "RL"]
     np.testing.assert_allclose(np.array(g["Points2D:positions"]), frames[10].result.reprojected, atol=1e-3)
     a = ents[P.YAW_ARROW]["rows"][10]
-    assert a["Arrows2D:colors"] == [rgba(P.RED)]
+    assert _style(ents, P.YAW_ARROW, a, "Arrows2D:colors") == [rgba(P.RED)]
+    # sizes and draw order travel with the static style: overlays above the mask
+    assert ents[P.CENTROIDS]["static"]["Points2D:radii"] == [5.0]
+    assert ents[P.YAW_ARROW]["static"]["Arrows2D:draw_order"] > ents[P.CENTROIDS]["static"]["Points2D:draw_order"]
     # arrow: from the rotor centroid along the projection of the body's +X axis
     r = frames[10].result
     T = r.T_cam_body
@@ -227,9 +236,9 @@ def test_real_pipeline_run_is_recorded(tmp_path):
     assert ents[f"{P.TIMING}/stages"]["static"]["SeriesLines:names"][-1] == "total"
     # the pipeline's reprojected model points are logged green, detected centroids blue
     greens = [r for r in ents[P.REPROJECTED]["rows"] if r["Points2D:positions"]]
-    assert greens and greens[-1]["Points2D:colors"] == [rgba(P.GREEN)]
+    assert greens and _style(ents, P.REPROJECTED, greens[-1], "Points2D:colors") == [rgba(P.GREEN)]
     blues = [r for r in ents[P.CENTROIDS]["rows"] if r["Points2D:positions"]]
-    assert blues and blues[-1]["Points2D:colors"] == [rgba(P.BLUE)]
+    assert blues and _style(ents, P.CENTROIDS, blues[-1], "Points2D:colors") == [rgba(P.BLUE)]
 
 
 def test_served_viewer_streams_and_stops(tmp_path):

@@ -2,10 +2,15 @@
 
 The decay image is shown square-root scaled through the inferno colormap (the
 scaling is folded into a 256-entry lookup table, about 0.3 ms for 640 x 480);
-the mask is sent as a 1-bit PNG (about 0.4 ms and a few kB).
+the mask is sent as a 1-bit PNG (bits packed by numpy, run-length deflate:
+about 0.1 ms and well under 1 kB for 640 x 480). :class:`DecayJpeg` keeps its
+uint8 and BGR buffers from frame to frame.
 """
 
 from __future__ import annotations
+
+import struct
+import zlib
 
 import cv2
 import numpy as np
@@ -91,13 +96,75 @@ def encode_decay_u8(u8: np.ndarray, jpeg_quality: int = 75) -> bytes:
     return buf.tobytes()
 
 
+def _png_chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+
+_PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+_PNG_END = _png_chunk(b"IEND", b"")
+
+
 def encode_mask(mask: np.ndarray) -> bytes:
-    """A 1-bit PNG (about 0.4 ms and a few kB for 640 x 480)."""
+    """A 1-bit greyscale PNG of ``mask > 0`` (lossless; about 0.1 ms and under 1 kB for a 640 x 480 mask).
+
+    The rows are bit-packed by numpy and deflated with zlib's run-length
+    strategy (a mask is mostly long runs of zeros): about 3x faster than
+    OpenCV's bilevel PNG writer for the same pixels.
+    """
     m = np.asarray(mask)
-    if m.dtype != np.uint8:
-        m = (m > 0).astype(np.uint8) * 255
-    ok, buf = cv2.imencode(".png", m, [cv2.IMWRITE_PNG_BILEVEL, 1, cv2.IMWRITE_PNG_COMPRESSION, 1])
-    return buf.tobytes()
+    if m.ndim != 2:
+        raise ValueError(f"a mask is a 2D array, got shape {m.shape}")
+    h, w = m.shape
+    bits = np.packbits(m > 0, axis=1)  # 1 = white, MSB first (the PNG bit order)
+    rows = np.zeros((h, bits.shape[1] + 1), np.uint8)  # a filter byte (0: none) before each row
+    rows[:, 1:] = bits
+    z = zlib.compressobj(1, zlib.DEFLATED, 15, 9, zlib.Z_RLE)
+    data = z.compress(rows) + z.flush()
+    return (_PNG_MAGIC + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 1, 0, 0, 0, 0))
+            + _png_chunk(b"IDAT", data) + _PNG_END)
+
+
+class DecayJpeg:
+    """JPEGs of decay images (square-root inferno), reusing the uint8 and BGR buffers between frames.
+
+    Same bytes as ``encode_decay_u8(decay_u8_from(src))``. (Colouring only the
+    snapshot's pixels in place was tried: numpy's fancy indexing of 3-byte
+    pixels costs more than OpenCV's table lookup over the whole image once a
+    snapshot has more than a few thousand live pixels.) Not thread-safe: one
+    per thread.
+    """
+
+    def __init__(self, jpeg_quality: int = 75) -> None:
+        self.params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+        self._u8: np.ndarray | None = None
+        self._bgr: np.ndarray | None = None
+
+    def image(self, src) -> np.ndarray | None:
+        """The BGR image of :func:`decay_source`'s output (a view of the reused buffer), or None."""
+        if src is None:
+            return None
+        if hasattr(src, "idx"):
+            h, w = int(src.height), int(src.width)
+            if self._u8 is None or self._u8.shape != (h, w):
+                self._u8 = np.empty((h, w), np.uint8)
+            u8 = self._u8
+            u8.fill(0)
+            val = np.asarray(src.val, dtype=np.float32)
+            m = float(val.max()) if val.size else 0.0
+            if m > 0 and np.isfinite(m):
+                u8.reshape(-1)[np.asarray(src.idx)] = cv2.convertScaleAbs(val, alpha=255.0 / m).ravel()
+        else:
+            u8 = decay_u8_from(src)
+        if self._bgr is None or self._bgr.shape[:2] != u8.shape:
+            self._bgr = np.empty(u8.shape + (3,), np.uint8)
+        return cv2.applyColorMap(u8, _LUT, dst=self._bgr)
+
+    def encode(self, src) -> bytes | None:
+        img = self.image(src)
+        if img is None:
+            return None
+        ok, buf = cv2.imencode(".jpg", img, self.params)
+        return buf.tobytes()
 
 
 def decay_rgb(decay: np.ndarray, max_width: int | None = None) -> np.ndarray:

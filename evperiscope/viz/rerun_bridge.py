@@ -59,8 +59,8 @@ import rerun.blueprint as rrb
 from ..geometry import QuadGeometry, euler_zyx_from_rot, quat_xyzw_from_rot
 from ..observe import Frame, Observer, RunInfo
 from . import paths as P
-from .imaging import (colormap_decay, decay_source, decay_u8, decay_u8_from, encode_decay,  # noqa: F401
-                      encode_decay_u8, encode_mask)
+from .imaging import (DecayJpeg, colormap_decay, decay_source, decay_u8, decay_u8_from,  # noqa: F401
+                      encode_decay, encode_decay_u8, encode_mask)
 
 APP_ID = "evperiscope"
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "wx", "wy", "wz")
@@ -174,6 +174,23 @@ def covariance_ellipsoid(cov3: np.ndarray, n_sigma: float = 3.0) -> tuple[np.nda
     if np.linalg.det(V) < 0:
         V[:, 0] = -V[:, 0]
     return n_sigma * np.sqrt(w), quat_xyzw_from_rot(V)
+
+
+def covariance_ellipsoids(cov3: np.ndarray, n_sigma: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`covariance_ellipsoid` of a stack of 3x3 covariances (N, 3, 3): half sizes (N, 3), quaternions (N, 4)."""
+    from scipy.spatial.transform import Rotation
+
+    c = np.asarray(cov3, dtype=float).reshape(-1, 3, 3)
+    c = 0.5 * (c + np.swapaxes(c, 1, 2))
+    w, V = np.linalg.eigh(c)
+    w = np.clip(w, 0.0, None)
+    flip = np.linalg.det(V) < 0
+    V[flip, :, 0] = -V[flip, :, 0]
+    if not len(c):
+        return np.zeros((0, 3)), np.zeros((0, 4))
+    q = Rotation.from_matrix(V).as_quat()  # x y z w
+    q[q[:, 3] < 0] *= -1.0
+    return n_sigma * np.sqrt(w), q
 
 
 def yaw_arrow(result: Any, camera, geometry: QuadGeometry, length_m: float | None = None):
@@ -451,6 +468,12 @@ class RerunObserver(Observer):
         self._closed = False
         self._img_queue: queue.Queue | None = None
         self._img_thread: threading.Thread | None = None
+        # images and 2D overlays are encoded into rows and sent in batches (send_columns), like the series
+        self._jpeg = DecayJpeg(self.jpeg_quality)
+        self._img_cols = {p: _Columns() for p in (P.DECAY, P.MASK, P.CENTROIDS, P.REPROJECTED, P.YAW_ARROW)}
+        self._img_pending = 0
+        self._img_sent_wall = time.monotonic()
+        self._img_send_lock = threading.Lock()
         if image_thread:
             self._img_queue = queue.Queue(maxsize=4)
             self._img_thread = threading.Thread(target=self._image_worker, daemon=True, name="rerun-images")
@@ -507,6 +530,10 @@ class RerunObserver(Observer):
                     static=True)
         rec.log(P.COVARIANCE, rr.Ellipsoids3D.from_fields(colors=[(255, 170, 30)], line_radii=0.002,
                                                           fill_mode="MajorWireframe"), static=True)
+        # overlay styles once; the per-window rows carry positions (and labels) only
+        rec.log(P.CENTROIDS, rr.Points2D.from_fields(colors=[P.BLUE], radii=5.0, draw_order=20), static=True)
+        rec.log(P.REPROJECTED, rr.Points2D.from_fields(colors=[P.GREEN], radii=3.0, draw_order=30), static=True)
+        rec.log(P.YAW_ARROW, rr.Arrows2D.from_fields(colors=[P.RED], radii=2.0, draw_order=40), static=True)
         # series styles (names and colours), static
         xyz = [(230, 60, 60), (60, 190, 60), (60, 110, 240), (160, 160, 160)]
         rec.log(f"{P.POSITION}/est", rr.SeriesLines(names=["x", "y", "z"], colors=xyz[:3]), static=True)
@@ -615,9 +642,8 @@ class RerunObserver(Observer):
             if sig.size >= 12:
                 self._col(f"{P.SIGMA}/velocity").add(t_us, wi, s=list(sig[6:9]))
                 self._col(f"{P.SIGMA}/rate").add(t_us, wi, s=list(sig[9:12] * _DEG))
-            if pos is not None:
-                half, q = covariance_ellipsoid(C[0:3, 0:3])
-                self._col(P.COVARIANCE).add(t_us, wi, c=np.asarray(pos, float), h=half, q=q)
+            if pos is not None:  # the ellipsoid's axes are computed for the whole batch when it is sent
+                self._col(P.COVARIANCE).add(t_us, wi, c=np.asarray(pos, float), cov=C[0:3, 0:3].copy())
                 self._had_cov = True
         elif self._had_cov:
             self._flush_one(P.COVARIANCE)
@@ -668,7 +694,7 @@ class RerunObserver(Observer):
             # materialise them here, encode and log them on the worker
             src, mask = decay_source(r), getattr(r, "mask", None)
             if self._img_queue is not None:
-                self._img_queue.put((t_us, wi, r, src, mask))
+                self._img_queue.put((t_us, wi, r, src, mask))  # waits while the worker is 4 windows behind
             else:
                 self._log_images(r, src, mask)
         if self._n % max(self.image_every, 10) == 1:
@@ -681,13 +707,24 @@ class RerunObserver(Observer):
     def _image_worker(self) -> None:
         q = self._img_queue
         while True:
-            item = q.get()
+            try:
+                item = q.get(timeout=0.1)
+            except queue.Empty:  # idle (paused, stepping, a slow source): show what is pending
+                if self._img_pending:
+                    self._send_images()
+                continue
             try:
                 if item is None:
+                    self._send_images()
                     return
+                if item == "send":
+                    self._send_images()
+                    continue
                 t_us, wi, r, src, mask = item
-                self._set_time(t_us, wi)  # set_time is per thread
-                self._log_images(r, src, mask)
+                self._add_images(t_us, wi, r, src, mask)
+                if self._img_pending >= self.flush_every or (
+                        self.grpc_url is not None and time.monotonic() - self._img_sent_wall > 0.1):
+                    self._send_images()
             except Exception as exc:  # noqa: BLE001 - never kill the run loop from the viewer side
                 import warnings
 
@@ -701,33 +738,62 @@ class RerunObserver(Observer):
             self._img_thread.join()
             self._img_thread = None
 
-    def _log_images(self, r: Any, src: Any, mask: np.ndarray | None) -> None:
-        rec = self.rec
-        u8 = decay_u8_from(src)
-        if u8 is not None:
-            rec.log(P.DECAY, rr.EncodedImage(contents=encode_decay_u8(u8, self.jpeg_quality),
-                                             media_type="image/jpeg"))
+    def _add_images(self, t_us: int, wi: int, r: Any, src: Any, mask: np.ndarray | None) -> None:
+        """Encode one window's images and 2D overlays into the pending rows (sent by :meth:`_send_images`)."""
+        cols = self._img_cols
+        blob = self._jpeg.encode(src)
+        if blob is not None:
+            cols[P.DECAY].add(t_us, wi, b=blob, m="image/jpeg")
         if mask is not None:
-            rec.log(P.MASK, rr.EncodedImage(contents=encode_mask(mask), media_type="image/png"))
+            cols[P.MASK].add(t_us, wi, b=encode_mask(mask), m="image/png")
         raw = getattr(r, "raw_centroids", None)
         raw = np.zeros((0, 2)) if raw is None else np.asarray(raw, dtype=float).reshape(-1, 2)
-        raw = raw[np.all(np.isfinite(raw), axis=1)]
-        rec.log(P.CENTROIDS, rr.Points2D(raw, colors=[P.BLUE], radii=5.0, draw_order=20))
+        cols[P.CENTROIDS].add(t_us, wi, p=raw[np.all(np.isfinite(raw), axis=1)])
         rp = getattr(r, "reprojected", None)
         if rp is not None:
             rp = np.asarray(rp, dtype=float).reshape(-1, 2)
             ok = np.all(np.isfinite(rp), axis=1)
             labels = [P.ROTOR_LABELS4[i] if len(rp) == 4 else str(i) for i in np.flatnonzero(ok)]
-            rec.log(P.REPROJECTED, rr.Points2D(rp[ok], colors=[P.GREEN], radii=3.0, labels=labels,
-                                               draw_order=30))
+            cols[P.REPROJECTED].add(t_us, wi, p=rp[ok], lab=labels)
         else:
-            rec.log(P.REPROJECTED, rr.Points2D(np.zeros((0, 2)), colors=[P.GREEN]))
+            cols[P.REPROJECTED].add(t_us, wi, p=np.zeros((0, 2)), lab=[])
         arrow = yaw_arrow(r, self.camera, self.geometry) if self.camera is not None else None
         if arrow is not None:
-            rec.log(P.YAW_ARROW, rr.Arrows2D(origins=[arrow[0]], vectors=[arrow[1]], colors=[P.RED], radii=2.0,
-                                             draw_order=40))
+            cols[P.YAW_ARROW].add(t_us, wi, o=np.asarray(arrow[0], float).reshape(1, 2),
+                                  v=np.asarray(arrow[1], float).reshape(1, 2))
         else:
-            rec.log(P.YAW_ARROW, rr.Arrows2D(origins=np.zeros((0, 2)), vectors=np.zeros((0, 2))))
+            cols[P.YAW_ARROW].add(t_us, wi, o=np.zeros((0, 2)), v=np.zeros((0, 2)))
+        self._img_pending += 1
+
+    def _send_images(self) -> None:
+        """Send the pending images and overlays, one ``send_columns`` per entity (any thread, one at a time)."""
+        with self._img_send_lock:
+            for path, c in self._img_cols.items():
+                if not len(c):
+                    continue
+                idx = [_time_index(np.asarray(c.t, dtype=np.int64), bool(self._as_timestamp)),
+                       rr.TimeColumn("window", sequence=np.asarray(c.w, dtype=np.int64))]
+                rows = c.rows
+                if "b" in rows:
+                    cols = rr.EncodedImage.columns(blob=rows["b"], media_type=rows["m"])
+                elif "v" in rows:
+                    lens = [len(o) for o in rows["o"]]
+                    cols = rr.Arrows2D.columns(origins=np.concatenate(rows["o"]),
+                                               vectors=np.concatenate(rows["v"])).partition(lens)
+                else:
+                    lens = [len(p) for p in rows["p"]]
+                    kw = {"labels": [lab for row in rows["lab"] for lab in row]} if "lab" in rows else {}
+                    cols = rr.Points2D.columns(positions=np.concatenate(rows["p"]), **kw).partition(lens)
+                self.rec.send_columns(path, indexes=idx, columns=cols)
+                c.clear()
+            self._img_pending = 0
+            self._img_sent_wall = time.monotonic()
+
+    def _log_images(self, r: Any, src: Any, mask: np.ndarray | None) -> None:
+        """Without the worker thread: encode and send at once."""
+        self._add_images(self._last_t_us, self._last_window, r, src, mask)
+        if self._img_pending >= self.flush_every or self.grpc_url is not None:
+            self._send_images()
 
     # ------------------------------------------------------------ batching
     def _flush_one(self, path: str) -> None:
@@ -739,9 +805,9 @@ class RerunObserver(Observer):
         rows = c.rows
         if "s" in rows:
             cols = rr.Scalars.columns(scalars=np.asarray(rows["s"], dtype=np.float64))
-        elif "h" in rows:
-            cols = rr.Ellipsoids3D.columns(centers=np.asarray(rows["c"]), half_sizes=np.asarray(rows["h"]),
-                                           quaternions=np.asarray(rows["q"]))
+        elif "cov" in rows:
+            half, q = covariance_ellipsoids(np.asarray(rows["cov"]))
+            cols = rr.Ellipsoids3D.columns(centers=np.asarray(rows["c"]), half_sizes=half, quaternions=q)
         else:
             cols = rr.Transform3D.columns(translation=np.asarray(rows["tr"]), quaternion=np.asarray(rows["q"]))
         self.rec.send_columns(path, indexes=idx, columns=cols)
@@ -832,7 +898,10 @@ class RerunObserver(Observer):
 
     def flush(self) -> None:
         if self._img_thread is not None:
-            self._img_queue.join()  # every queued image logged
+            self._img_queue.put("send")
+            self._img_queue.join()  # every queued image encoded and sent
+        else:
+            self._send_images()
         with self._lock:
             self._flush_columns()
             self.rec.flush()
@@ -849,6 +918,7 @@ class RerunObserver(Observer):
             return
         self._closed = True
         self._stop_image_worker()
+        self._send_images()
         with self._lock:
             self._set_time(self._last_t_us, self._last_window)
             self.map.finish()
