@@ -109,10 +109,12 @@ def disc_bboxes(cam, rotors: list[Rotor], margin_px: int = 2) -> list[tuple[int,
     return out
 
 
-def disc_pixels(cam, rays: np.ndarray, rotor: Rotor, box=None):
+def disc_pixels(cam, rays: np.ndarray, rotor: Rotor, box=None, occluded: np.ndarray | None = None, out=None):
     """Pixels whose ray hits the disc: (flat idx int64, r_m, phi_rad, range_m) or None.
 
     ``rays``: (H*W, 3) float64 per-raw-pixel ray directions (z = 1) in the camera frame.
+    ``occluded``: optional flat bool mask of pixels hidden by something nearer (skipped).
+    ``out``: optional (idx, r, phi, range) arrays of at least the box's size to write into.
     """
     if box is None:
         box = disc_bboxes(cam, [rotor])[0]
@@ -120,26 +122,29 @@ def disc_pixels(cam, rays: np.ndarray, rotor: Rotor, box=None):
         return None
     u0, v0, u1, v1 = box
     m = (u1 - u0) * (v1 - v0)
-    idx = np.empty(m, np.int64)
-    r = np.empty(m)
-    phi = np.empty(m)
-    rng_m = np.empty(m)
+    idx, r, phi, rng_m = out if out is not None else (np.empty(m, np.int64), np.empty(m), np.empty(m), np.empty(m))
     n = _disc_kernel(rays, cam.width, u0, v0, u1, v1, np.ascontiguousarray(rotor.R_cam_prop, dtype=np.float64),
                      np.ascontiguousarray(rotor.center_cam, dtype=np.float64), rotor.radius_m,
-                     rotor.params.hub_radius_frac * rotor.radius_m, idx, r, phi, rng_m)
+                     rotor.params.hub_radius_frac * rotor.radius_m, idx, r, phi, rng_m,
+                     _NO_MASK if occluded is None else occluded, occluded is not None)
     if n == 0:
         return None
     return idx[:n], r[:n], phi[:n], rng_m[:n]
 
 
+_NO_MASK = np.zeros(1, np.bool_)
+
+
 @njit(cache=True)
-def _disc_kernel(rays, width, u0, v0, u1, v1, R, c, radius, r_hub, idx, r_out, phi_out, rng_out):
+def _disc_kernel(rays, width, u0, v0, u1, v1, R, c, radius, r_hub, idx, r_out, phi_out, rng_out, occ, use_occ):
     n0, n1, n2 = R[0, 2], R[1, 2], R[2, 2]
     cn = c[0] * n0 + c[1] * n1 + c[2] * n2
     k = 0
     for v in range(v0, v1):
         for u in range(u0, u1):
             p = v * width + u
+            if use_occ and occ[p]:
+                continue
             dx, dy, dz = rays[p, 0], rays[p, 1], rays[p, 2]
             den = dx * n0 + dy * n1 + dz * n2
             if not (abs(den) > 1e-12):
@@ -163,46 +168,45 @@ def _disc_kernel(rays, width, u0, v0, u1, v1, R, c, radius, r_hub, idx, r_out, p
 
 def rotor_overrides(cam, rays: np.ndarray, rotors: list[Rotor], S1: np.ndarray, occluded: list,
                     a_rel: float, b_rel: float, dark_level: float, boxes_out: list | None = None,
-                    boxes: list | None = None):
+                    boxes: list | None = None, scratch: np.ndarray | None = None):
     """Override intervals of every propeller pixel in (a, b].
 
     ``S1``: flat slow log intensity (what the blade hides); ``occluded``: one flat
     bool array (or None) per rotor: pixels where something nearer than that disc
-    (frame, arms, occluders) hides it.
+    (frame, arms, occluders) hides it. ``scratch``: optional int64 array of H*W
+    entries, all -1 (kept so), reused across calls.
     Returns (idx, n_iv, iv_start, iv_t0, iv_t1, iv_level) for the sensor model,
     or None when no disc is visible.
     """
-    parts = []
     fpx = 0.5 * (cam.fx + cam.fy)
     if boxes is None:
         boxes = disc_bboxes(cam, rotors)
     if boxes_out is not None:
         boxes_out.extend(b for b in boxes if b is not None)
+    total = sum((bx[2] - bx[0]) * (bx[3] - bx[1]) for bx in boxes if bx is not None)
+    if total == 0:
+        return None
+    idx, r, phi, rng_m = np.empty(total, np.int64), np.empty(total), np.empty(total), np.empty(total)
+    which = np.empty(total, np.int32)
+    n = n_parts = 0
     for k, rot in enumerate(rotors):
         if boxes[k] is None:
             continue
-        hit = disc_pixels(cam, rays, rot, boxes[k])
+        hit = disc_pixels(cam, rays, rot, boxes[k], occluded[k], (idx[n:], r[n:], phi[n:], rng_m[n:]))
         if hit is None:
             continue
-        idx, r, phi, rng_m = hit
-        keep = ~occluded[k][idx] if occluded[k] is not None else np.ones(idx.shape[0], bool)
-        if not keep.all():
-            idx, r, phi, rng_m = idx[keep], r[keep], phi[keep], rng_m[keep]
-        if idx.shape[0] == 0:
-            continue
-        parts.append((rng_m, idx, r, phi, np.full(idx.shape[0], k, np.int32)))
-    if not parts:
+        which[n:n + hit[0].shape[0]] = k
+        n += hit[0].shape[0]
+        n_parts += 1
+    if n == 0:
         return None
-    rng_m = np.concatenate([p[0] for p in parts])
-    idx = np.concatenate([p[1] for p in parts])
-    r = np.concatenate([p[2] for p in parts])
-    phi = np.concatenate([p[3] for p in parts])
-    which = np.concatenate([p[4] for p in parts])
-    if len(parts) > 1 and _boxes_overlap([boxes[k] for k in range(len(rotors)) if boxes[k] is not None]):
-        keep = _nearest_unique(idx, rng_m)  # a pixel seen through two discs: the nearer one wins
+    idx, r, phi, rng_m, which = idx[:n], r[:n], phi[:n], rng_m[:n], which[:n]
+    if n_parts > 1 and _boxes_overlap([boxes[k] for k in range(len(rotors)) if boxes[k] is not None]):
+        if scratch is None:
+            scratch = np.full(S1.shape[0], -1, np.int64)
+        keep = _nearest_unique(idx, rng_m, scratch)  # a pixel seen through two discs: the nearer one wins
         if not keep.all():
             idx, r, phi, rng_m, which = idx[keep], r[keep], phi[keep], rng_m[keep], which[keep]
-    n_rot = len(rotors)
     theta0 = np.array([rt.theta0_rad for rt in rotors])
     spin = np.array([float(rt.spin) for rt in rotors])
     omega = np.array([rt.omega_radps * 1e-6 for rt in rotors])  # rad/us
@@ -210,28 +214,29 @@ def rotor_overrides(cam, rays: np.ndarray, rotors: list[Rotor], S1: np.ndarray, 
     radius = np.array([rt.radius_m for rt in rotors])
     pwm_phase = np.array([rt.pwm_phase_us for rt in rotors])
     pp = rotors[0].params
-    chord = pp.chord_m(r / radius[which])
-    # angular half-width of the blade and of the pixel footprint at radius r
-    w_blade = np.arctan(0.5 * chord / r)
-    w_pix = 0.5 * (rng_m / fpx) / r
-    w_eff = np.maximum(w_blade, w_pix)
-    frac = np.minimum(1.0, w_blade / w_pix)
-    i_bg = np.maximum(np.exp(S1[idx]) - np.exp(dark_level), 0.0)
-    i_dark = np.exp(dark_level)
-    lv_blade = np.log(frac * pp.blade_intensity + (1 - frac) * i_bg + i_dark)
-    rf = r / radius[which]
-    if pp.led:
+    m = idx.shape[0]
+    # angular half-width of the blade (chord narrows toward the tip) and of the pixel footprint at radius r;
+    # the transcendental functions stay numpy's (vectorized, and the outputs stay byte-identical by seed)
+    arg, w_pix, rf = np.empty(m), np.empty(m), np.empty(m)
+    _blade_geometry(r, rng_m, which, radius, fpx, pp.hub_radius_frac, pp.r_chord_max_frac, pp.chord_root_m,
+                    pp.chord_max_m - pp.chord_root_m, max(pp.r_chord_max_frac - pp.hub_radius_frac, 1e-6),
+                    pp.chord_max_m, pp.chord_tip_m - pp.chord_max_m, max(1 - pp.r_chord_max_frac, 1e-6),
+                    arg, w_pix, rf)
+    w_blade = np.arctan(arg)
+    e_bg = np.exp(S1[idx])
+    i_dark = float(np.exp(dark_level))
+    w_eff, x_blade, x_on = np.empty(m), np.empty(m), np.empty(m)
+    led_any = bool(pp.led)
+    _blade_levels(w_blade, w_pix, e_bg, i_dark, pp.blade_intensity, led_any, min(1.0, pp.led_width_m / pp.chord_max_m),
+                  pp.led_intensity, w_eff, x_blade, x_on)
+    lv_blade = np.log(x_blade)
+    if led_any:
         led_here = (rf >= pp.led_r0_frac) & (rf <= pp.led_r1_frac)
-        f_led = frac * min(1.0, pp.led_width_m / pp.chord_max_m)
-        lv_on = np.where(led_here,
-                         np.log(f_led * pp.led_intensity + (frac - f_led) * pp.blade_intensity
-                                + (1 - frac) * i_bg + i_dark), lv_blade)
+        lv_on = np.where(led_here, np.log(x_on), lv_blade)
     else:
         lv_on = lv_blade
     period = 2 * np.pi / pp.n_blades
-    led_any = bool(pp.led)
     pwm_T = 1e6 / pp.led_pwm_hz if pp.led_pwm_hz > 0 else 0.0
-    m = idx.shape[0]
     n_iv = np.zeros(m, np.int32)
     iv_start = np.empty(m, np.int64)
     iv_t0 = np.empty(m * MAX_IV)  # written compactly (iv_start): only the used pages are ever touched
@@ -240,6 +245,48 @@ def rotor_overrides(cam, rays: np.ndarray, rotors: list[Rotor], S1: np.ndarray, 
     _blade_intervals(phi, w_eff, which, theta0, spin, omega, tref, pwm_phase, lv_blade, lv_on, period, a_rel, b_rel,
                      led_any, pwm_T, pp.led_duty, n_iv, iv_t0, iv_t1, iv_lv, iv_start)
     return idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv
+
+
+@njit(cache=True)
+def _blade_geometry(r, rng_m, which, radius, fpx, hub, rcm, c_root, d_up, den_up, c_max, d_down, den_down,
+                    arg_out, w_pix_out, rf_out):
+    """Per pixel: arctan argument of the blade half-width, the pixel footprint's half-width, r / R.
+
+    Same arithmetic, in the same order, as :meth:`PropellerParams.chord_m` and the numpy expressions
+    ``0.5 * chord / r`` and ``0.5 * (range / f) / r`` (so the results are bit-identical)."""
+    for q in range(r.shape[0]):
+        rr = r[q]
+        rf = rr / radius[which[q]]
+        if rf < rcm:
+            cl = (rf - hub) / den_up
+            cl = 0.0 if cl < 0.0 else (1.0 if cl > 1.0 else cl)
+            chord = c_root + d_up * cl
+        else:
+            cl = (rf - rcm) / den_down
+            cl = 0.0 if cl < 0.0 else (1.0 if cl > 1.0 else cl)
+            chord = c_max + d_down * cl
+        arg_out[q] = 0.5 * chord / rr
+        w_pix_out[q] = 0.5 * (rng_m[q] / fpx) / rr
+        rf_out[q] = rf
+
+
+@njit(cache=True)
+def _blade_levels(w_blade, w_pix, e_bg, i_dark, blade_i, led, led_share, led_i, w_eff_out, x_blade_out, x_on_out):
+    """Effective angular half-width, and the linear intensities (before the log) of a pixel covered by
+    the blade and by its LED strip: blade coverage ``frac`` over the background sky ``e_bg - i_dark``."""
+    for q in range(w_blade.shape[0]):
+        wb = w_blade[q]
+        wp = w_pix[q]
+        w_eff_out[q] = wb if wb >= wp else wp
+        fr = wb / wp
+        frac = fr if fr < 1.0 else 1.0
+        i_bg = np.float64(e_bg[q]) - i_dark
+        if i_bg < 0.0:
+            i_bg = 0.0
+        x_blade_out[q] = frac * blade_i + (1 - frac) * i_bg + i_dark
+        if led:
+            f_led = frac * led_share
+            x_on_out[q] = f_led * led_i + (frac - f_led) * blade_i + (1 - frac) * i_bg + i_dark
 
 
 def _boxes_overlap(boxes) -> bool:
@@ -319,25 +366,19 @@ def _blade_intervals(phi, w_eff, which, theta0, spin, omega, tref, pwm_phase, lv
 
 
 @njit(cache=True)
-def _nearest_unique(idx, rng_m):
-    """Mask keeping, for every pixel index seen more than once, only its nearest (first on ties) entry."""
+def _nearest_unique(idx, rng_m, best):
+    """Mask keeping, for every pixel index seen more than once, only its nearest (first on ties) entry.
+
+    ``best``: int64 scratch over all pixels, all -1 on entry and on return. O(n)."""
     n = idx.shape[0]
-    keep = np.ones(n, np.bool_)
-    if n < 2:
-        return keep
-    order = np.argsort(idx, kind="mergesort")
-    i = 0
-    while i < n:
-        j = i + 1
-        while j < n and idx[order[j]] == idx[order[i]]:
-            j += 1
-        if j - i > 1:
-            best = order[i]
-            for q in range(i + 1, j):
-                if rng_m[order[q]] < rng_m[best]:
-                    best = order[q]
-            for q in range(i, j):
-                if order[q] != best:
-                    keep[order[q]] = False
-        i = j
+    keep = np.zeros(n, np.bool_)
+    for q in range(n):
+        p = idx[q]
+        bq = best[p]
+        if bq < 0 or rng_m[q] < rng_m[bq]:
+            best[p] = q
+    for q in range(n):
+        keep[q] = best[idx[q]] == q
+    for q in range(n):
+        best[idx[q]] = -1
     return keep

@@ -205,6 +205,7 @@ class Simulator:
         self._S0 = np.zeros(n_pix, np.float32)
         self._S1 = np.zeros(n_pix, np.float32)
         self._valid = np.zeros(n_pix, np.int64)
+        self._disc_scratch = np.full(n_pix, -1, np.int64)  # rotor_overrides' nearest-disc scratch
         self._last_tick = None
         self._occluder_center = None
         self.full_scan = False
@@ -431,7 +432,8 @@ class Simulator:
         for depth in rotor_depth:
             ms = [m for d, m in masks if d < depth]
             rot_occ.append(None if not ms else (ms[0] if len(ms) == 1 else np.logical_or.reduce(ms)))
-        prop = rotor_overrides(self.camera, self.rays, rotors, S1, rot_occ, a, b, L.dark_level, boxes=boxes)
+        prop = rotor_overrides(self.camera, self.rays, rotors, S1, rot_occ, a, b, L.dark_level, boxes=boxes,
+                               scratch=self._disc_scratch)
         if not sens.initialized:
             sens.initialize(S1, b)
             S0[:] = S1
