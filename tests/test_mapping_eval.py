@@ -124,3 +124,16 @@ def test_orchard_run_splits_volume_into_tree_and_floor_and_feeds_the_observer():
     s = steps[-1]
     assert s["map"] is res["maps"]["EVPeriscope (fixed)"] and s["depth"].shape == (360, 640)
     assert {"T_world_uav", "T_world_ugv", "camera", "T_uav_depthcam", "stats"} <= set(s)
+
+
+def test_orchard_run_with_lidar_odometry_registers_maps_off_the_true_pose():
+    world = World(trees=(Tree(3.0, 2.0),), bounds=(-1.0, 6.0, -4.0, 4.0), ugv_start=(0.0, 0.0, 0.0),
+                  drive_path=((0.0, 0.0), (5.0, 0.0)))
+    kw = dict(world=world, max_steps=40, lidars=("vlp16",))
+    truth = run_orchard(**kw)
+    lio = run_orchard(ugv_pose="lio", **kw)
+    assert truth["_meta"]["lio_rmse_m"] is None and lio["_meta"]["lio_rmse_m"] > 0.0
+    a, b = truth["maps"]["UGV Camera"].occupied(), lio["maps"]["UGV Camera"].occupied()
+    assert np.count_nonzero(a != b) > 0  # same sensor data, registered with a different pose
+    with pytest.raises(InputError):
+        run_orchard(ugv_pose="gps", **kw)

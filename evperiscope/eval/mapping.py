@@ -4,7 +4,9 @@ The UGV drives 35 m between two rows of trees (scene ``orchard``: 4 rows, 0.5 m
 grass on the floor) at 0.8 m/s. Each sensor is integrated into its own 0.1 m
 log-odds voxel map with free-space carving:
 
-* UGV LiDAR (OS0-128-like, 128 x 1024, 0.7 m above the ground, 40 m, 5 Hz sweeps);
+* UGV LiDARs, each in its own map (``--lidar``; :data:`~evperiscope.sim.world_sensors.LIDAR_MODELS`),
+  0.7 m above the ground, 10 Hz sweeps: ``vlp16`` (a typical ground-robot LiDAR, 16 channels over +-15 deg,
+  1800 per turn, 100 m) and ``os0-128`` (the paper's, 128 channels over +-45 deg, 1024 per turn, 40 m);
 * UGV camera (forward depth/stereo, 0.45 m above the ground, 8 m, 5 Hz);
 * periscope: the UAV's forward depth camera (640 x 360, 8 m, 5 Hz), registered
   into the UGV frame through the relative pose, for each registration of
@@ -19,6 +21,13 @@ the relative-pose error). The UAV's true motion about its setpoint in 12.5 mph
 wind comes from :class:`~evperiscope.mapping.periscope.TrackingMotion`; the
 estimate from :class:`~evperiscope.mapping.periscope.EstimateNoise` (Table I
 error levels), not from the event pipeline (see the README).
+
+``tree_m3`` / ``floor_m3`` split each volume into voxels touching a trunk or crown and voxels touching
+only the grass top / ground (the rest are false positives): the floor dominates every map.
+
+``--rrd FILE`` records one periscope map (``--rrd-map``) through the Rerun bridge (viz's ``MapFeed``):
+height-coloured voxel tiles re-sent only where they changed, the depth frustum and image, the UAV and UGV
+poses and trajectories, on the ``t`` timeline of the drive.
 
 Precision: share of occupied voxels that touch a solid of the true world
 (signed distance at the voxel centre <= half the voxel diagonal; grass counts
@@ -40,8 +49,8 @@ from ..mapping.periscope import (REGISTRATIONS, T_UGV_EVCAM, EstimateNoise, ImuA
 from ..mapping.tracker import PurePursuit
 from ..mapping.ugv import Unicycle
 from ..report import Report
-from ..sim.world import World
-from ..sim.world_sensors import LIDAR_MODELS, UgvLidar, ugv_camera_sensor, uav_depth_sensor
+from ..sim.world import HIT_GRASS, World
+from ..sim.world_sensors import LIDAR_MODELS, LidarOdometry, UgvLidar, ugv_camera_sensor, uav_depth_sensor
 
 HELP = "orchard mapping: occupied volume of UGV LiDAR / UGV camera / periscope, precision and recall vs truth"
 
@@ -59,6 +68,9 @@ def add_arguments(p) -> None:
                    help="LiDAR sweep rate, Hz (default: each model's own, 10)")
     p.add_argument("--voxel", type=float, default=0.1, help="voxel size, m (default 0.1)")
     p.add_argument("--speed", type=float, default=0.8, help="UGV speed, m/s (default 0.8)")
+    p.add_argument("--ugv-pose", choices=("truth", "lio"), default="truth",
+                   help="UGV pose the maps are registered with: truth (default: isolates what each sensor sees) or "
+                        "lio (the UGV's LiDAR odometry model)")
     p.add_argument("--rrd", metavar="FILE.rrd", default=None,
                    help="record the periscope map through the Rerun bridge: height-coloured voxel tiles sent "
                         "incrementally, the depth frustum, UAV and UGV poses and trajectories")
@@ -73,13 +85,19 @@ def lidar_label(name: str) -> str:
 def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed_mps: float = 0.8,
                 world: World | None = None, max_steps: int | None = None, lidar_rate_hz: float | None = None,
                 alt_m: float = 1.5, depth_range_m: float = 8.0, occupied_logodds: float = 0.0,
-                stride: int = 2, lidars=("vlp16", "os0-128"), observer=None, observe_map: str = "fixed") -> dict:
+                stride: int = 2, lidars=("vlp16", "os0-128"), observer=None, observe_map: str = "fixed",
+                ugv_pose: str = "truth") -> dict:
     """Drive the orchard row and build the maps. Returns dict name -> metrics (+ the maps under 'maps').
 
     ``lidars``: :data:`~evperiscope.sim.world_sensors.LIDAR_MODELS` names, each mapped at its own rate
     (or ``lidar_rate_hz``). ``observer(step_dict)`` (e.g. ``viz.map_logger.MapFeed.observer``) is called at
     every depth frame with the periscope map of registration ``observe_map``.
+    ``ugv_pose``: the UGV pose every map is registered with: ``truth``, or ``lio`` = the UGV's LiDAR odometry
+    (:class:`~evperiscope.sim.world_sensors.LidarOdometry`, 10 Hz, its noise set by the share of the first
+    LiDAR's returns that reach structure beyond the grass; the sensors still see from the true pose).
     """
+    if ugv_pose not in ("truth", "lio"):
+        raise InputError(f"ugv_pose must be 'truth' or 'lio', got {ugv_pose!r}")
     world = world or World.scene("orchard")
     cfg = MapConfig(voxel_m=voxel_m, max_range_m=depth_range_m, occupied_logodds=occupied_logodds)
     lidar_names = [lidar_label(n) for n in lidars]
@@ -103,6 +121,11 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
     k = 0
     n_frames = 0
     n_lidar = {n: 0 for n in sensors}
+    lio = LidarOdometry(rate_hz=10.0, seed=seed + 7) if ugv_pose == "lio" else None
+    every_lio = max(1, int(round(1.0 / (10.0 * dt))))
+    T_reg = None
+    lio_err = []
+    frac = 1.0
     while not driver.done(ugv.pose) and k < 200_000 and (max_steps is None or k < max_steps):
         ugv.step(dt, driver.command(ugv.pose))
         T_w_ugv = ugv.T_world_ugv
@@ -112,23 +135,36 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
         T_o_uav = vio.step(dt, T_w_ugv @ T_UGV_EVCAM @ T_cb_true)
         T_cb_fused = fuser.step(dt, T_w_ugv, T_cb_est, T_o_uav)
         t0 = time.perf_counter()
+        scans = {}
         for n, L in sensors.items():
             if k % every_lidar[n] == 0:
-                o, e, h, _ = L.scan(world, T_w_ugv)
-                maps[n].integrate_rays(o, e, h, max_range_m=L.max_range_m)
-                n_lidar[n] += 1
+                scans[n] = L.scan(world, T_w_ugv)
+        if lio is not None:
+            if scans:
+                _, _, h, cls = next(iter(scans.values()))
+                frac = float(np.mean(h & (cls != HIT_GRASS)))
+            if k % every_lio == 0 or T_reg is None:
+                T_reg = lio.update(T_w_ugv, frac)
+            lio_err.append(float(np.hypot(*(T_reg[:2, 3] - T_w_ugv[:2, 3]))))
+        # correction from the true UGV pose to the one the maps are registered with
+        C = np.eye(4) if lio is None else T_reg @ np.linalg.inv(T_w_ugv)
+        for n, (o, e, h, _) in scans.items():
+            maps[n].integrate_rays(C[:3, :3] @ o + C[:3, 3], e @ C[:3, :3].T + C[:3, 3], h,
+                                   max_range_m=sensors[n].max_range_m)
+            n_lidar[n] += 1
+        T_w_reg = C @ T_w_ugv
         t1 = time.perf_counter()
         if k % every == 0:
             n_frames += 1
             d, T_cam = ugvcam.render(world, T_w_ugv)
-            maps["UGV Camera"].integrate_depth(d, ugvcam.cam, T_cam, stride=stride)
+            maps["UGV Camera"].integrate_depth(d, ugvcam.cam, C @ T_cam, stride=stride)
             t2 = time.perf_counter()
             T_true_depth = depthcam_in_world(T_w_ugv, T_cb_true)
             d, _ = uavcam.render(world, T_true_depth @ np.linalg.inv(uavcam.T_mount_cam))
             for kind in REGISTRATIONS:
                 T_cb = registration_pose(kind, T_cb_true, T_cb_fused if kind == "fused" else T_cb_est, imu_rp,
                                          alt_m)
-                st = maps[f"EVPeriscope ({kind})"].integrate_depth(d, uavcam.cam, depthcam_in_world(T_w_ugv, T_cb),
+                st = maps[f"EVPeriscope ({kind})"].integrate_depth(d, uavcam.cam, depthcam_in_world(T_w_reg, T_cb),
                                                                    stride=stride)
                 if observer is not None and kind == observe_map:
                     observer({"t_s": k * dt, "T_world_uav": T_w_ugv @ T_UGV_EVCAM @ T_cb_true,
@@ -159,6 +195,8 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
                   "tree_recall": float(np.count_nonzero(occ & tree_surface) / max(1, tree_surface.sum())),
                   "surface_recall": float(np.count_nonzero(occ & all_surface) / max(1, all_surface.sum()))}
     out["_meta"] = {"frames": n_frames, "lidar_scans": n_lidar, "drive_s": k * dt, "timings_s": timings,
+                    "ugv_pose": ugv_pose,
+                    "lio_rmse_m": float(np.sqrt(np.mean(np.square(lio_err)))) if lio_err else None,
                     "truth_surface_voxels": int(all_surface.sum()), "tree_surface_voxels": int(tree_surface.sum()),
                     "lidars": {lidar_label(n): {"model": n, "beams": L.n_beams, "columns": L.n_columns,
                                                 "vfov_half_deg": L.vfov_half_deg, "max_range_m": L.max_range_m,
@@ -202,7 +240,8 @@ def run(args) -> Report:
     try:
         res = run_orchard(seed=args.seed, rate_hz=args.rate, voxel_m=args.voxel, speed_mps=args.speed,
                           lidar_rate_hz=args.lidar_rate, stride=args.stride, lidars=lidars,
-                          observer=feed.observer if feed else None, observe_map=args.rrd_map)
+                          observer=feed.observer if feed else None, observe_map=args.rrd_map,
+                          ugv_pose=args.ugv_pose)
     finally:
         if feed is not None:
             feed.close()
@@ -231,9 +270,11 @@ def run(args) -> Report:
                          f"({meta['lidar_scans'][n]} sweeps)")
     rep.notes.append("tree_m3 = occupied voxels touching a trunk or crown; floor_m3 = touching only the grass top / "
                      "ground; volume - tree - floor = false positives")
-    rep.notes.append(f"{meta['frames']} depth frames per camera over a {meta['drive_s']:.1f} s drive; all maps use "
-                     "the UGV's true pose; the relative-pose estimate is a Table-I-sized noise model (not the event "
-                     "pipeline); the UAV tilts into 12.5 mph wind")
+    pose_txt = ("the UGV's true pose" if meta["ugv_pose"] == "truth" else
+                f"the UGV's LiDAR odometry (model; position RMSE {meta['lio_rmse_m']:.3f} m)")
+    rep.notes.append(f"{meta['frames']} depth frames per camera at {args.rate:g} Hz (pixel stride {args.stride}) over a "
+                     f"{meta['drive_s']:.1f} s drive; all maps use {pose_txt}; the relative-pose estimate is a "
+                     "Table-I-sized noise model (not the event pipeline); the UAV tilts into 12.5 mph wind")
     if args.rrd:
         rep.notes.append(f"periscope map ({args.rrd_map}) recorded to {args.rrd}")
     rep.data = {"methods": res, "meta": meta, "ratio_periscope_over_camera": ratios,

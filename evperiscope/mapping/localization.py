@@ -115,6 +115,130 @@ def run_loop(seed: int = 0, speed_mps: float = 0.6, dt_s: float = 0.05, lidar_ra
     return res
 
 
+class _TeleopLoop:
+    """``ugv_driver`` of :func:`run_loop_closed`: drives the loop (pure pursuit on the true pose, i.e. a
+    teleoperator who sees the robot) once the mission tracks, and samples every localization source."""
+
+    def __init__(self, world: World, seed: int, speed_mps: float, lidar_rate_hz: float, control=None):
+        x0, y0, _ = world.ugv_start
+        self.world = world
+        self.driver = PurePursuit(((x0, y0),) + tuple(world.drive_path), speed_mps=speed_mps, lookahead_m=0.8)
+        self.vio = UgvVio(seed=seed + 1)
+        self.lo = LidarOdometry(rate_hz=lidar_rate_hz, seed=seed + 2)
+        self.lidar = UgvLidar(n_columns=512, seed=seed + 3)
+        self.gps = UgvGps(seed=seed + 4)
+        self.control = control
+        self.dt_us = 50_000
+        self.period_us = {"vio": int(1e6 / self.vio.rate_hz), "lo": int(1e6 / lidar_rate_hz),
+                          "gps": int(1e6 / self.gps.rate_hz)}
+        self.next_us = {k: 0 for k in self.period_us}
+        self.next_cmd_us = 0
+        self.cmd = (0.0, 0.0)
+        self.t0_us = None
+        self._T_world_odom = None
+        self._T_map_uav = None
+        self._T_cb_est = None
+        self.cur: dict = {}
+        self.out = {k: [] for k in ("t", "truth") + SOURCES}
+        self.lost: list[bool] = []
+        self.structure: list[float] = []
+        self.est_valid = 0
+        self.samples = 0
+        self.uav_in_crown = 0
+
+    def __call__(self, frame):
+        from ..geometry import euler_zyx_from_rot
+
+        ex = frame.extra or {}
+        t_us = int(frame.window.t1_us)
+        vio = ex.get("vio")
+        if vio is not None:
+            T_ob = np.asarray(vio["T_odom_body"])
+            if self._T_world_odom is None:
+                self._T_world_odom = np.asarray(ex["T_world_uav"]) @ np.linalg.inv(T_ob)
+            self._T_map_uav = self._T_world_odom @ T_ob
+        est = getattr(frame.result, "T_cam_body", None)
+        if est is not None and getattr(frame.result, "pose_valid", True):
+            self._T_cb_est = np.asarray(est)
+        if frame.mission_state != "tracking" or self._T_map_uav is None:
+            return (0.0, 0.0) if self.t0_us is not None else None
+        if self.t0_us is None:
+            self.t0_us = t_us
+        if t_us < self.next_cmd_us:
+            return self.cmd
+        self.next_cmd_us = t_us + self.dt_us
+        T = np.asarray(ex["T_world_ugv"])
+        pose = np.array([T[0, 3], T[1, 3], float(np.arctan2(T[1, 0], T[0, 0]))])
+        if self.driver.done(pose):
+            if self.control is not None:
+                self.control.stop()
+            self.cmd = (0.0, 0.0)
+            return self.cmd
+        c = self.driver.command(pose)
+        self.cmd = (c.v_mps, c.omega_radps)
+        if self.world.point_in_solid(np.asarray(ex["T_world_uav"])[:3, 3], 0.2)[0]:
+            self.uav_in_crown += 1
+        for k, dt_us in self.period_us.items():
+            if t_us < self.next_us[k]:
+                continue
+            self.next_us[k] = t_us + dt_us
+            if k == "vio":
+                self.cur[SOURCES[0]] = self.vio.update(self.world, T, dt_us * 1e-6)[:3, 3]
+                self.lost.append(self.vio.lost)
+            elif k == "lo":
+                _, _, hit, cls = self.lidar.scan(self.world, T)
+                frac = float(np.mean(hit & (cls != HIT_GRASS)))
+                self.structure.append(frac)
+                self.cur[SOURCES[1]] = self.lo.update(T, frac)[:3, 3]
+            else:
+                self.cur[SOURCES[2]] = np.array([*self.gps.sample(T, dt_us * 1e-6), 0.0])
+        rp = euler_zyx_from_rot(self._T_map_uav[:3, :3])[:2]  # roll/pitch: the UAV's gravity-aligned VIO
+        self.samples += 1
+        if self._T_cb_est is not None:
+            self.est_valid += 1
+            self.cur[SOURCES[3]] = ugv_from_uav(self._T_map_uav,
+                                                registration_pose("estimated", None, self._T_cb_est, rp))[:3, 3]
+        self.cur[SOURCES[4]] = ugv_from_uav(self._T_map_uav, registration_pose("fixed", None, None, rp))[:3, 3]
+        if all(s in self.cur for s in SOURCES):
+            self.out["t"].append((t_us - self.t0_us) * 1e-6)
+            self.out["truth"].append(T[:3, 3].copy())
+            for s in SOURCES:
+                self.out[s].append(np.array(self.cur[s], dtype=float))
+        return self.cmd
+
+
+def run_loop_closed(seed: int = 0, speed_mps: float = 0.35, duration_s: float = 110.0,
+                    lidar_rate_hz: float = 5.0) -> dict:
+    """:func:`run_loop` with EVPeriscope's relative pose from the event pipeline, in closed loop.
+
+    Control's ``fly`` runs scenario ``foliage`` (event simulator with 10-15 mph wind, UAV VIO; pipeline;
+    mission/PID with the UGV feed-forward) while the UGV is driven around the loop (pure pursuit on its true
+    pose, at ``speed_mps``: the UAV's planar command limit is 0.5 m/s). The EVPeriscope sources are the
+    simulator's UAV VIO re-expressed in the UGV frame through the pipeline's ``T_cam_body`` (position, yaw;
+    roll/pitch from the VIO) or through the fixed setpoint. The UGV's own sensors are the same models as
+    :func:`run_loop`. Same return shape as :func:`run_loop`.
+    """
+    from ..control.closed_loop import fly
+    from ..runtime import RunControl
+
+    world = World.scene("foliage")
+    control = RunControl()
+    drv = _TeleopLoop(world, seed, speed_mps, lidar_rate_hz, control)
+    wind = float(np.random.default_rng(seed).uniform(10, 15)) * 0.44704
+    summary = fly("foliage", seed=seed, duration_s=duration_s, ugv_driver=drv, sim_kwargs={"wind_mps": wind},
+                  control=control)
+    res = {k: np.asarray(v) for k, v in drv.out.items()}
+    res["meta"] = {"vio_lost_frac": float(np.mean(drv.lost)) if drv.lost else 0.0,
+                   "lidar_structure_frac": float(np.mean(drv.structure)) if drv.structure else float("nan"),
+                   "duration_s": float(res["t"][-1]) if len(res["t"]) else 0.0,
+                   "loop_length_m": drv.driver.length_m, "closed_loop": True, "wind_mph": wind / 0.44704,
+                   "completed": bool(control.stopped), "pipeline_pose_frac": drv.est_valid / max(1, drv.samples),
+                   "uav_in_crown_frac": drv.uav_in_crown / max(1, drv.samples),
+                   "fly_tracking": summary.get("tracking"), "realtime_factor": summary.get("realtime_factor"),
+                   "track_losses": summary.get("track_losses")}
+    return res
+
+
 def evaluate(res: dict) -> dict:
     """ATE RMSE per source (planar x, y; SE(3) alignment in the plane) and the aligned trajectories."""
     ref = res["truth"][:, :2]
