@@ -233,8 +233,20 @@ def _windows(rate_mev: float, n: int, altitude: float):
     return hover_windows(n, z_m=altitude, rate_ev_s=rate_mev * 1e6, seed=7, noise_frac=noise)
 
 
-def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, warm: int = 40):
-    """Ours over the whole stream, then the baseline over the same (regenerated, seeded) stream."""
+BLOCK = 10
+"""Stored windows are stepped in blocks of this many, ours then the baseline."""
+
+
+def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, warm: int = 40,
+               inline: bool = False):
+    """Ours and the baseline on the same seeded stream.
+
+    Default: the timed windows are generated first (as a reader thread would hand them over) and both
+    implementations then step through them in blocks of ``BLOCK`` windows, each after its own warm-up on
+    the same warm-up windows.
+    ``inline``: each window is generated just before each implementation steps it (ours over the whole
+    stream, then the baseline over the regenerated stream).
+    """
     from ..pipeline import Pipeline
 
     pl = Pipeline()
@@ -244,7 +256,10 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
     theirs: dict[str, list[float]] = {k: [] for k in STAGES}
     valid = 0
     n_ev = 0
-    for w, _T in _windows(rate_mev, warm + n_timed, altitude):
+    base = BaselinePipeline() if baseline else None
+
+    def step_ours(w):
+        nonlocal valid, n_ev
         c0 = time.thread_time()
         r = pl.step(w)
         c1 = time.thread_time()
@@ -255,17 +270,40 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
                 ours[k].append(r.timings_ms[k])
             ours["decay cpu"].append(timed.last_ms)
             ours["cpu"].append((c1 - c0) * 1e3)
-    if baseline:
-        base = BaselinePipeline()
+
+    def step_base(w):
+        c0 = time.thread_time()
+        tb = base.step(w)
+        c1 = time.thread_time()
+        if w.index >= warm:
+            for k in WALL:
+                theirs[k].append(tb[k])
+            theirs["decay cpu"].append(tb["decay cpu"])
+            theirs["cpu"].append((c1 - c0) * 1e3)
+
+    if inline:
         for w, _T in _windows(rate_mev, warm + n_timed, altitude):
-            c0 = time.thread_time()
-            tb = base.step(w)
-            c1 = time.thread_time()
-            if w.index >= warm:
-                for k in WALL:
-                    theirs[k].append(tb[k])
-                theirs["decay cpu"].append(tb["decay cpu"])
-                theirs["cpu"].append((c1 - c0) * 1e3)
+            step_ours(w)
+        if base is not None:
+            for w, _T in _windows(rate_mev, warm + n_timed, altitude):
+                step_base(w)
+    else:
+        stored = []
+        for w, _T in _windows(rate_mev, warm + n_timed, altitude):
+            if w.index < warm:
+                step_ours(w)
+                if base is not None:
+                    step_base(w)
+            else:
+                stored.append(w)
+        for b0 in range(0, len(stored), BLOCK):
+            # blocks of consecutive windows, each implementation in turn (both see the same load drift;
+            # within a block each keeps its own state in cache, as when it runs alone)
+            for w in stored[b0:b0 + BLOCK]:
+                step_ours(w)
+            if base is not None:
+                for w in stored[b0:b0 + BLOCK]:
+                    step_base(w)
     return ours, theirs, valid, n_ev / max(n_timed, 1)
 
 
@@ -285,7 +323,8 @@ def run(args):
     data = {}
     for rate in args.rates:
         n = max(20, args.windows // 3) if rate >= 50 else args.windows
-        ours, theirs, valid, ev_per_win = _time_rate(rate, n, args.altitude, not args.no_baseline)
+        ours, theirs, valid, ev_per_win = _time_rate(rate, n, args.altitude, not args.no_baseline,
+                                                        inline=getattr(args, "inline", False))
 
         def fmt(d):
             return [f"{np.median(d[k]):.3f} / {np.percentile(d[k], 95):.3f}" for k in STAGES]
@@ -324,10 +363,15 @@ def run(args):
         entry["ratio"] = r
         data[f"{rate:g}"] = entry
     rep.data = data
+    inline = getattr(args, "inline", False)
     rep.notes.append("synthetic hover at %.1f m: 4 two-blade propellers (own speeds) plus uniform noise "
                      "(5 %% of the rate, at most 0.5 Mev/s), raw fisheye pixels; the first 40 windows are "
-                     "warm-up; ours runs over the whole stream, then the baseline over the same seeded "
-                     "stream (no cache interference)" % args.altitude)
+                     "warm-up; %s" % (args.altitude, (
+                         "--inline: each window generated just before it is timed (ours over the whole stream, "
+                         "then the baseline over the same seeded stream)") if inline else (
+                         "the timed windows are generated first, then ours and the baseline step through the "
+                         "same windows in turns of %d consecutive windows (as windows handed over by a reader "
+                         "thread; --inline generates each window just before it is timed)" % BLOCK)))
     rep.notes.append("ratio target >= 10x; timings are wall clock on a shared machine: a loaded machine "
                      "inflates every number (run it alone for the real figure)")
     return rep

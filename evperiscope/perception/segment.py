@@ -135,10 +135,15 @@ def clean_roi(roi: np.ndarray, x0: int, y0: int, thr: float, n_above: int, width
         return Segmentation(width, height, thr, 0, empty)
     ko = int(open_kernel_px) if open_kernel_px and open_kernel_px > 1 else 0
     kd = int(dilate_kernel_px) if dilate_kernel_px and dilate_kernel_px > 1 else 0
-    if ko:
-        roi = cv2.morphologyEx(roi, cv2.MORPH_OPEN, _kernel(ko))
-    if kd:
-        roi = cv2.dilate(roi, _kernel(kd))
+    if ko and kd and ko % 2 and kd % 2:
+        # opening then dilation = erosion by ko, then one dilation by ko + kd - 1 (two centred odd squares
+        # dilate like one square of the summed reach): one OpenCV pass less
+        roi = cv2.dilate(cv2.erode(roi, _kernel(ko)), _kernel(ko + kd - 1))
+    else:
+        if ko:
+            roi = cv2.morphologyEx(roi, cv2.MORPH_OPEN, _kernel(ko))
+        if kd:
+            roi = cv2.dilate(roi, _kernel(kd))
     pts = cv2.findNonZero(roi)
     if pts is None:
         return Segmentation(width, height, thr, n_above, empty, roi, x0, y0)
