@@ -8,7 +8,15 @@ Measured in one run, on the same windows:
    (target: at most 3x the pipeline alone);
 3. a replay of the recording with logging at ``--image-every 10`` compared
    with the recording's own duration (target: at least 2x faster than real time);
-4. series logging, one ``rr.log`` per row vs buffered ``rr.send_columns``.
+4. series logging, one ``rr.log`` per row vs buffered ``rr.send_columns``,
+   and what the Rerun SDK costs per call for an image and a 2D overlay;
+5. where the image cost goes: the decay snapshot on the run loop's thread,
+   the JPEG of the decay image, the 1-bit PNG of the mask (per logged window);
+6. the event reader alone (MCAP, the recording's events in Mev/s, with and
+   without its background thread) and its ``info()`` scan;
+7. map logging (``--map-frames``): depth frames of the ``orchard`` scene
+   integrated into a voxel map alone vs with the map layer logging the changed
+   tiles, the UAV pose and the depth image into an ``.rrd``.
 
 The recording is simulated (``Simulator.run_to_mcap``) into a temporary
 folder and replayed through the MCAP reader, like a real bag; when the
@@ -22,6 +30,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 HELP = "cost of Rerun logging: full rate vs the pipeline alone, replay at --image-every 10 vs real time"
 
 
@@ -31,6 +41,8 @@ def add_arguments(p) -> None:
     p.add_argument("--image-every", type=int, default=10, metavar="N", help="image decimation of the replay (10)")
     p.add_argument("--synthetic", action="store_true", help="skip the simulator: synthetic events in memory")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--map-frames", type=int, default=20, metavar="N",
+                   help="depth frames of the map-logging figure (0 skips it; default 20)")
 
 
 def _source_factory(args, tmp: Path, notes: list[str]):
@@ -52,7 +64,11 @@ def _source_factory(args, tmp: Path, notes: list[str]):
                          f"{time.perf_counter() - t0:.1f} s; replayed from {path.name} through the MCAP reader")
             gt = read_ground_truth(path)
             cam = sim.camera
-            return (lambda: open_source(path)), gt, cam, f"simulated {args.scenario}"
+
+            def make():
+                return open_source(path)
+            make.path = path
+            return make, gt, cam, f"simulated {args.scenario}"
         except Exception as exc:  # noqa: BLE001 - the bench must survive a missing / broken simulator
             notes.append(f"simulator unavailable ({type(exc).__name__}: {exc}); "
                          "using synthetic propeller events in memory instead")
@@ -72,6 +88,110 @@ def _timed_run(make_source, cam, gt, observers, t_end_us=None) -> tuple[float, d
     return time.perf_counter() - t0, summ
 
 
+def _reader_rates(path: Path, repeats: int = 2) -> dict:
+    """Mev/s (wall and CPU) of the MCAP reader alone over ``path``, with and without its thread, and of info()."""
+    from ..io.base import open_source
+
+    out: dict = {}
+    for label, kw in (("thread", {}), ("no thread", {"prefetch": False})):
+        best_w = best_c = float("inf")
+        n = 0
+        for _ in range(repeats):
+            src = open_source(path, **kw)
+            t0, c0 = time.perf_counter(), time.process_time()
+            with src:
+                n = sum(c.shape[0] for c in src.chunks())
+            best_w = min(best_w, time.perf_counter() - t0)
+            best_c = min(best_c, time.process_time() - c0)
+        out[label] = {"events": n, "wall_s": best_w, "cpu_s": best_c}
+    src = open_source(path)
+    t0, c0 = time.perf_counter(), time.process_time()
+    with src:
+        src.info()
+    out["info"] = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+    return out
+
+
+def _image_costs(make_source, cam, n_max: int = 120) -> dict:
+    """ms per logged window of the image path's steps, over the recording's first windows."""
+    from ..config import Config
+    from ..events import iter_windows
+    from ..pipeline import Pipeline
+    from ..viz.imaging import DecayJpeg, decay_source, encode_mask
+
+    pl = Pipeline(Config(), cam)
+    items, snap_s = [], []
+    with make_source() as src:
+        for win in iter_windows(src.chunks(), pl.config.perception.window_us):
+            r = pl.step(win)
+            t0 = time.process_time()
+            d = decay_source(r)
+            snap_s.append(time.process_time() - t0)
+            m = getattr(r, "mask", None)
+            items.append((d, None if m is None else np.array(m)))
+            if len(items) >= n_max:
+                break
+    jpeg = DecayJpeg()
+    t0 = time.process_time()
+    sizes = [len(jpeg.encode(d) or b"") for d, _ in items]
+    t1 = time.process_time()
+    masks = [len(encode_mask(m)) for _, m in items if m is not None]
+    t2 = time.process_time()
+    n = max(len(items), 1)
+    return {"windows": len(items), "snapshot_ms": 1e3 * float(np.median(snap_s)) if snap_s else float("nan"),
+            "jpeg_ms": 1e3 * (t1 - t0) / n, "jpeg_kb": float(np.mean(sizes)) / 1e3 if sizes else 0.0,
+            "mask_ms": 1e3 * (t2 - t1) / max(len(masks), 1), "mask_kb": float(np.mean(masks)) / 1e3 if masks else 0.0}
+
+
+def _map_logging(n_frames: int, tmp: Path) -> dict:
+    """Map frames/s: depth integration alone vs integration + tile update + MapLayer logging to an .rrd."""
+    from types import SimpleNamespace
+
+    from ..geometry import make_T
+    from ..mapping.occupancy import MapConfig, VoxelMap
+    from ..sim.world import World
+    from ..sim.world_sensors import uav_depth_sensor
+    from ..viz.map_logger import tile_update
+    from ..viz.rerun_bridge import RerunObserver
+
+    world = World.scene("orchard")
+    sensor = uav_depth_sensor(seed=0)
+    frames = []
+    for i in range(n_frames + 1):
+        T_w_uav = make_T(np.eye(3), (-2.0 + 0.08 * i, 0.05 * np.sin(i), 1.85))  # 0.8 m/s at 10 Hz
+        d, T_w_cam = sensor.render(world, T_w_uav)
+        frames.append((d, T_w_cam, T_w_uav))
+
+    def fresh():
+        return VoxelMap.around(world.bounds, (-0.3, 5.5), MapConfig(max_range_m=8.0))
+
+    warm = fresh()
+    warm.integrate_depth(frames[0][0], sensor.cam, frames[0][1])  # compile / warm up, not timed
+    tile_update(warm, None)
+    res = {}
+    for label in ("integration alone", "+ map layer logging"):
+        vmap = fresh()
+        obs = RerunObserver(tmp / "map.rrd", image_every=1) if label != "integration alone" else None
+        tiles = 0
+        t0, c0 = time.perf_counter(), time.process_time()
+        for i, (d, T_w_cam, T_w_uav) in enumerate(frames[1:]):
+            st = vmap.integrate_depth(d, sensor.cam, T_w_cam)
+            if obs is not None:
+                upd = tile_update(vmap, st)
+                tiles += len(upd["tiles"]) if upd else 0
+                extra = {"T_world_uav": T_w_uav, "depth": SimpleNamespace(image=d, cam=sensor.cam, T_world_cam=T_w_cam)}
+                if upd:
+                    extra["map_tiles"] = upd
+                obs.log_extra(100_000 * (i + 1), extra, window=20 * (i + 1))  # 10 Hz on the 5 ms window clock
+        if obs is not None:
+            obs.close()
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+        res[label] = {"fps_wall": n_frames / wall, "fps_cpu": n_frames / cpu, "ms_wall": 1e3 * wall / n_frames,
+                      "tiles_per_frame": tiles / n_frames if obs is not None else 0.0,
+                      "rrd_mb": (tmp / "map.rrd").stat().st_size / 1e6 if obs is not None else 0.0}
+    return res
+
+
 def run(args):
     from ..report import Report
 
@@ -81,7 +201,7 @@ def run(args):
         tmp = Path(d)
         make_source, gt, cam, label = _source_factory(args, tmp, notes)
         try:
-            from ..viz.rerun_bridge import RerunObserver, measure_series_logging
+            from ..viz.rerun_bridge import RerunObserver, measure_image_logging, measure_series_logging
         except ImportError as exc:
             notes.append(f"rerun is not importable ({exc}); nothing to measure")
             return rep
@@ -112,13 +232,50 @@ def run(args):
               full_rrd.stat().st_size / 1e6, "<= 3x pipeline", bool(ratio <= 3.0))
         t.add(f"+ Rerun, --image-every {args.image_every}", dec_s, 1e3 * dec_s / n, dec_s / base_s, rt_factor,
               dec_rrd.stat().st_size / 1e6, ">= 2x real time", bool(rt_factor >= 2.0))
-        t2 = rep.table("series logging (rerun), per scalar row", ["method", "us / row", "speed-up"])
+        t2 = rep.table("Rerun SDK cost (this machine), per row", ["what", "us / row", "speed-up"])
         m = measure_series_logging(2000)
-        t2.add("rr.log per row (set_time + log)", m["log_us"], 1.0)
-        t2.add("rr.send_columns, one batch", m["columns_us"], m["log_us"] / m["columns_us"])
-        notes.append("the bridge buffers series, transforms and the covariance ellipsoid and sends them with "
-                     "rr.send_columns every 400 windows (20 when streaming to a viewer); images and 2D overlays "
-                     "go through rr.log at the --image-every rate")
+        t2.add("scalar series: rr.log per row (set_time + log)", m["log_us"], 1.0)
+        t2.add("scalar series: rr.send_columns, one batch", m["columns_us"], m["log_us"] / m["columns_us"])
+        mi = measure_image_logging(300)
+        t2.add("16 kB JPEG: rr.log per image", mi["image_log_us"], 1.0)
+        t2.add("16 kB JPEG: rr.send_columns, one batch", mi["image_columns_us"],
+               mi["image_log_us"] / mi["image_columns_us"])
+        t2.add("4 points 2D: rr.log per row", mi["points_log_us"], 1.0)
+        t2.add("4 points 2D: rr.send_columns, one batch", mi["points_columns_us"],
+               mi["points_log_us"] / mi["points_columns_us"])
+        notes.append("the bridge buffers series, transforms, the covariance ellipsoid, the images and their 2D "
+                     "overlays (styles logged once, static) and sends them with rr.send_columns every 400 windows "
+                     "(when streaming to a viewer: series every 20 windows, images within 0.1 s)")
+        ic = _image_costs(make_source, cam)
+        t3 = rep.table(f"image path, CPU per logged window ({ic['windows']} windows)", ["step", "thread", "ms", "kB"])
+        t3.add("decay snapshot (pipeline's sparse pixels)", "run loop", ic["snapshot_ms"], "-")
+        t3.add("decay image: colormap + JPEG q75", "image worker", ic["jpeg_ms"], ic["jpeg_kb"])
+        t3.add("mask: 1-bit PNG", "image worker", ic["mask_ms"], ic["mask_kb"])
+        rd = _reader_rates(path) if (path := getattr(make_source, "path", None)) is not None else None
+        if rd is not None:
+            n_ev = rd["thread"]["events"]
+            t4 = rep.table(f"event reader alone: {path.suffix} file, {n_ev} events", ["reader", "wall s", "Mev/s wall",
+                                                                                     "Mev/s CPU"])
+            for k in ("thread", "no thread"):
+                t4.add(f"McapEventSource ({k})", rd[k]["wall_s"], n_ev / rd[k]["wall_s"] / 1e6,
+                       n_ev / rd[k]["cpu_s"] / 1e6)
+            t4.add("info() scan (cached per file once done)", rd["info"]["wall_s"],
+                   n_ev / rd["info"]["wall_s"] / 1e6, n_ev / rd["info"]["cpu_s"] / 1e6)
+            rep.data["reader"] = {k: {**v, "mev_s_wall": n_ev / v["wall_s"] / 1e6, "mev_s_cpu": n_ev / v["cpu_s"] / 1e6}
+                                  for k, v in rd.items()}
+            notes.append("Runner.run() calls source.info() before the first window: the replay figures above include "
+                         "one info() scan of the recording (as `evperiscope run` does)")
+        if args.map_frames > 0:
+            mp = _map_logging(int(args.map_frames), tmp)
+            a, b = mp["integration alone"], mp["+ map layer logging"]
+            t5 = rep.table(f"map logging: {args.map_frames} orchard depth frames 640x360 into 0.1 m voxels, "
+                           "changed 2 m tiles + UAV pose + half-size depth image every 5th frame",
+                           ["run", "frames/s wall", "frames/s CPU", "ms / frame", "tiles / frame", "rrd MB"])
+            t5.add("integration alone", a["fps_wall"], a["fps_cpu"], a["ms_wall"], "-", "-")
+            t5.add("+ map layer logging", b["fps_wall"], b["fps_cpu"], b["ms_wall"], b["tiles_per_frame"], b["rrd_mb"])
+            rep.data["map_logging"] = mp
+            rep.data["map_logging_ms_per_frame"] = b["ms_wall"] - a["ms_wall"]
+        rep.data["image_costs"] = ic
         notes.append(f"full-rate run: {full_obs.viz_ms_total / n:.2f} ms / window of logging on the run loop's "
                      "thread (series buffering, text, waiting for the image worker, which builds, encodes and "
                      "logs the JPEG decay image, 1-bit PNG mask and 2D overlays)")
