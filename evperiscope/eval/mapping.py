@@ -192,6 +192,8 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
                   "precision": tp / n_occ if n_occ else float("nan"),
                   "tree_m3": int(on_tree.sum()) * voxel_m ** 3,
                   "floor_m3": (tp - int(on_tree.sum())) * voxel_m ** 3,  # grass top / ground, not a tree
+                  "floor_area_m2": _floor_area(m, world, on_tree, half),
+                  "crown_top_m3": int(np.count_nonzero(on_tree & (c[:, 2] > _crown_mid(world)))) * voxel_m ** 3,
                   "tree_recall": float(np.count_nonzero(occ & tree_surface) / max(1, tree_surface.sum())),
                   "surface_recall": float(np.count_nonzero(occ & all_surface) / max(1, all_surface.sum()))}
     out["_meta"] = {"frames": n_frames, "lidar_scans": n_lidar, "drive_s": k * dt, "timings_s": timings,
@@ -205,6 +207,20 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
                                for n, L in zip(lidars, sensors.values())}}
     out["maps"] = maps
     return out
+
+
+def _floor_area(m: VoxelMap, world: World, on_tree: np.ndarray, half: float) -> float:
+    """Ground-plan area (m^2) of the voxel columns holding an occupied floor (grass top / ground) voxel."""
+    idx = m.occupied_indices()
+    c = m.centers(idx)
+    floor = ~on_tree & (world.sdf(c) <= half)
+    cols = np.unique(idx[floor][:, :2], axis=0) if floor.any() else np.zeros((0, 2))
+    return float(len(cols) * m.voxel_m ** 2)
+
+
+def _crown_mid(world: World) -> float:
+    """Mean crown-centre height: 'crown top' voxels lie above it (what only a view from above reaches)."""
+    return float(np.mean(world.tree_array[:, 4])) if len(world.trees) else np.inf
 
 
 def _surface(world: World, m: VoxelMap, half: float, ground: bool = True, grass: bool = True) -> np.ndarray:
@@ -249,14 +265,14 @@ def run(args) -> Report:
     meta = res.pop("_meta")
     rep = Report(f"evperiscope eval mapping: orchard row, {args.voxel:g} m voxels")
     t = rep.table("Volume mapped (the paper's table) and accuracy against the true world",
-                  ["method", "volume_m3", "paper_m3", "tree_m3", "floor_m3", "precision", "tree_recall",
-                   "surface_recall"])
+                  ["method", "volume_m3", "paper_m3", "tree_m3", "crown_top_m3", "floor_m3", "floor_area_m2",
+                   "precision", "tree_recall", "surface_recall"])
     for n in [lidar_label(x) for x in lidars] + list(ORDER):
         r = res[n]
         paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
                              ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
-        t.add(n, r["volume_m3"], paper, r["tree_m3"], r["floor_m3"], r["precision"], r["tree_recall"],
-              r["surface_recall"])
+        t.add(n, r["volume_m3"], paper, r["tree_m3"], r["crown_top_m3"], r["floor_m3"], r["floor_area_m2"],
+              r["precision"], r["tree_recall"], r["surface_recall"])
     cam = res["UGV Camera"]["volume_m3"]
     ratios = {k: res[f"EVPeriscope ({k})"]["volume_m3"] / cam if cam else float("nan")
               for k in ("fixed", "estimated", "fused")}
@@ -268,8 +284,9 @@ def run(args) -> Report:
         rep.notes.append(f"{n}: {L['beams']} channels over +-{L['vfov_half_deg']:g} deg, {L['columns']} per turn, "
                          f"{L['max_range_m']:g} m, {L['rate_hz']:g} Hz, {L['height_m']:.2f} m above the ground "
                          f"({meta['lidar_scans'][n]} sweeps)")
-    rep.notes.append("tree_m3 = occupied voxels touching a trunk or crown; floor_m3 = touching only the grass top / "
-                     "ground; volume - tree - floor = false positives")
+    rep.notes.append("tree_m3 = occupied voxels touching a trunk or crown (crown_top_m3: those above the crown "
+                     "centres); floor_m3 = touching only the grass top / ground, over floor_area_m2 of ground plan; "
+                     "volume - tree - floor = false positives")
     pose_txt = ("the UGV's true pose" if meta["ugv_pose"] == "truth" else
                 f"the UGV's LiDAR odometry (model; position RMSE {meta['lio_rmse_m']:.3f} m)")
     rep.notes.append(f"{meta['frames']} depth frames per camera at {args.rate:g} Hz (pixel stride {args.stride}) over a "
