@@ -1215,10 +1215,12 @@ class McapWriter:
 def bench_decode(n_events: int = 1_000_000, repeats: int = 3, seed: int = 0) -> list[tuple[str, float]]:
     """Measured EventArray CDR decode (and encode) throughput, events/s.
 
-    Returns ``[(format, events_per_s), ...]``: the vectorized CDR decoder on
-    one message of ``n_events`` (best of ``repeats``), the same through a whole
-    MCAP write + :class:`McapEventSource` read (1 ms packets, including zstd
-    and the reorder buffer), and the encoder.
+    Returns ``[(format, events_per_s), ...]``: the compiled CDR decoder on
+    one message of ``n_events`` (best of ``repeats``), alone and with the
+    sensor clip in the same pass (what the reader runs), on 1000-event
+    messages, the encoder, and whole MCAP files read by
+    :class:`McapEventSource` (1 ms packets, zstd, reorder buffer; with and
+    without the background thread) and its ``info()`` scan.
     """
     import tempfile
 
@@ -1240,6 +1242,11 @@ def bench_decode(n_events: int = 1_000_000, repeats: int = 3, seed: int = 0) -> 
 
     data = cdr.encode_event_array(ev, 640, 480)
     out = [("EventArray CDR decode, one message (numba pass over the bytes)", n_events / best(lambda: cdr.decode_event_array(data)))]
+    layout = cdr._event_array_layout(data)
+    dst = empty_events(n_events)
+    dst_u8 = dst.view(np.uint8)
+    out.append(("EventArray CDR decode + sensor clip, one pass (the reader's kernel)",
+                n_events / best(lambda: cdr.decode_event_array_clipped(data, layout, dst, 0, 640, 480, dst_u8))))
     small = [cdr.encode_event_array(ev[k:k + 1000], 640, 480) for k in range(0, n_events, 1000)]
 
     def decode_small():
@@ -1255,12 +1262,19 @@ def bench_decode(n_events: int = 1_000_000, repeats: int = 3, seed: int = 0) -> 
                 for k in range(0, n_events, 1000 * rate_mev):  # 1 ms packets
                     w.write_events("/dvs/events", ev[k:k + 1000 * rate_mev], 640, 480)
 
-            def read_all(p=p):
-                with McapEventSource(p) as src:
+            def read_all(p=p, thread=True):
+                with McapEventSource(p, prefetch=thread) as src:
                     for _ in src.chunks():
                         pass
+
+            def info(p=p):
+                with McapEventSource(p) as src:
+                    src.info()
             out.append((f"McapEventSource EventArray, {rate_mev} Mev/s in 1 ms packets (zstd, reorder)",
                         n_events / best(read_all)))
+            out.append((f"McapEventSource EventArray, {rate_mev} Mev/s, no reader thread",
+                        n_events / best(lambda: read_all(thread=False))))
+            out.append((f"McapEventSource.info() scan, {rate_mev} Mev/s", n_events / best(info)))
     return out
 
 
