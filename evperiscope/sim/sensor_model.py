@@ -160,9 +160,9 @@ class EventSensor:
         self.initialized = False
         self._key_k = None
         self._q_p = None
-        if getattr(self, "_hot_list", None):
-            self._is_hot[np.concatenate(self._hot_list)] = False
-        self._hot_list = []
+        if getattr(self, "_hot", None) is not None:
+            self._is_hot[self._hot] = False
+        self._hot = None
         self._prev_regions = []
 
     # ------------------------------------------------------------ readout
@@ -189,14 +189,14 @@ class EventSensor:
             return None
         cands = []
         if getattr(self, "_is_hot", None) is None:
-            self._is_hot = np.zeros(n_pix, bool)
-            self._hot_list = []
+            self._is_hot = np.zeros(n_pix, np.bool_)
+            self._hot = None
         if new_key or getattr(self, "_q_p", None) is None:
             if getattr(self, "_q_p", None) is not None:
                 cands.append(self._q_p[self._q_pos:])
-            if self._hot_list:
-                self._is_hot[np.concatenate(self._hot_list)] = False
-            self._hot_list = []
+            if self._hot is not None:
+                self._is_hot[self._hot] = False
+            self._hot = None
             self._boxes_added = set()
             k, K0, K1, T0k, T1k = sky_key
             tc = np.empty(K0.shape[0])
@@ -212,26 +212,24 @@ class EventSensor:
         if j > self._q_pos:
             cands.append(self._q_p[self._q_pos:j])
             self._q_pos = j
-        W = self.width
         boxes = list(regions or []) + list(getattr(self, "_prev_regions", []))
         self._prev_regions = list(regions or [])
+        new_boxes = []
         for box in boxes:
             u0, v0, u1, v1 = box
             if u1 > u0 and v1 > v0 and box not in self._boxes_added:  # a box already added is all hot
                 self._boxes_added.add(box)
-                cands.append((np.arange(v0, v1)[:, None] * W + np.arange(u0, u1)[None, :]).ravel())
-        new = np.concatenate(cands).astype(np.int64) if cands else np.zeros(0, np.int64)
-        if new.shape[0]:
-            new = new[~self._is_hot[new]]
-            if new.shape[0]:
-                new = np.unique(new)
-                self._is_hot[new] = True
-                self._hot_list.append(new)
-        if not self._hot_list:
-            return np.zeros(0, np.int64)
-        if len(self._hot_list) > 1:  # keep one sorted array: memory-order scans are cache friendly
-            self._hot_list = [np.sort(np.concatenate(self._hot_list))]
-        return self._hot_list[0]
+                new_boxes.append(box)
+        if cands or new_boxes:
+            c = (cands[0] if len(cands) == 1 else np.concatenate(cands)).astype(np.int64, copy=False) if cands \
+                else np.zeros(0, np.int64)
+            bx = np.array(new_boxes, np.int64).reshape(-1, 4)
+            out = np.empty(c.shape[0] + int(np.sum((bx[:, 2] - bx[:, 0]) * (bx[:, 3] - bx[:, 1]))), np.int64)
+            n_new = _mark_hot(c, bx, self.width, self._is_hot, out)
+            if n_new:  # keep one sorted array: memory-order scans are cache friendly
+                new = np.sort(out[:n_new])
+                self._hot = new if self._hot is None else _merge_sorted(self._hot, new)
+        return self._hot if self._hot is not None else np.zeros(0, np.int64)
 
     def readout(self, t0_us: int, t1_us: int, S0: np.ndarray, S1: np.ndarray, a_rel: float, b_rel: float,
                 ticks_rel: np.ndarray, prop: tuple | None = None, scan: np.ndarray | None = None) -> np.ndarray:
@@ -534,6 +532,52 @@ def _scan_override(idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv, S0, S1, a, b, ticks
         lref[p] = lr
         t_ready[p] = tr
     return n
+
+
+@njit(cache=True)
+def _mark_hot(cand, boxes, width, is_hot, out):
+    """Mark the candidate pixels and every pixel of ``boxes`` (k x (u0, v0, u1, v1)) hot; the pixels
+    that were not hot yet go to ``out`` (each once); returns their count."""
+    n = 0
+    for i in range(cand.shape[0]):
+        p = cand[i]
+        if not is_hot[p]:
+            is_hot[p] = True
+            out[n] = p
+            n += 1
+    for b in range(boxes.shape[0]):
+        for v in range(boxes[b, 1], boxes[b, 3]):
+            for u in range(boxes[b, 0], boxes[b, 2]):
+                p = v * width + u
+                if not is_hot[p]:
+                    is_hot[p] = True
+                    out[n] = p
+                    n += 1
+    return n
+
+
+@njit(cache=True)
+def _merge_sorted(x, y):
+    """Merge of two sorted int64 arrays."""
+    out = np.empty(x.shape[0] + y.shape[0], np.int64)
+    i = j = k = 0
+    while i < x.shape[0] and j < y.shape[0]:
+        if x[i] <= y[j]:
+            out[k] = x[i]
+            i += 1
+        else:
+            out[k] = y[j]
+            j += 1
+        k += 1
+    while i < x.shape[0]:
+        out[k] = x[i]
+        i += 1
+        k += 1
+    while j < y.shape[0]:
+        out[k] = y[j]
+        j += 1
+        k += 1
+    return out
 
 
 @njit(cache=True)
