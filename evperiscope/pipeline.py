@@ -30,7 +30,7 @@ from .estimation.ordering import associate, layout_residuals, order_by_angle, or
 from .estimation.pnp import first_pose, position_from_spacing
 from .events import Window
 from .geometry import transform_points
-from .perception.cluster import kmeans, rim_circles
+from .perception.cluster import decay_view, kmeans, rim_circles
 from .perception.decay import DecaySnapshot, fused_lookup, undistort_lookup
 from .perception.fastdecay import FastDecay
 from .perception.segment import PEAK_FRACTION, Segmentation, clean_roi, roi_margin
@@ -355,7 +355,8 @@ class Pipeline:
                         d = np.linalg.norm(ordered[:, None] - ordered[None], axis=2)
                         gate = 0.75 * float(np.min(d[np.triu_indices(k, 1)]))
                         rc = rim_circles(seg.points, seg.roi, seg.x0, seg.y0, ordered, gate, pc.rim_tolerance_px,
-                                         pc.rim_tolerance_frac, aspect=self.K[0, 0] / self.K[1, 1])
+                                         pc.rim_tolerance_frac, aspect=self.K[0, 0] / self.K[1, 1],
+                                         decay=decay_view(self.decay_state, seg.threshold))
                         pts0 = np.where(np.isfinite(rc.centers), rc.centers, ordered)
                     T0, why = first_pose(pts0, self.B, self.K, ec.max_tilt_deg, ec.min_altitude_m,
                                          ec.max_altitude_m)
@@ -510,7 +511,8 @@ class Pipeline:
         if z > 0.05:
             r_gate = max(radius, RADIUS_DISCS * self.K[0, 0] * self.config.geometry.prop_radius_m / z + 3.0)
         rc = rim_circles(seg.points, seg.roi, seg.x0, seg.y0, ordered, r_gate, pc.rim_tolerance_px,
-                         pc.rim_tolerance_frac, aspect=self.K[0, 0] / self.K[1, 1])
+                         pc.rim_tolerance_frac, aspect=self.K[0, 0] / self.K[1, 1],
+                         decay=decay_view(self.decay_state, seg.threshold))
         ok = np.isfinite(rc.centers[sel, 0])
         return rc.centers, sel[ok]
 

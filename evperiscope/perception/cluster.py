@@ -137,6 +137,30 @@ def kmeans(points: np.ndarray, k: int, init: np.ndarray | None, outlier_radius_p
 
 # ---------------------------------------------------------------- rim circles
 
+RIM_LOW_FRACTION = 0.5
+"""The rim walk (:func:`rim_circles` with ``decay``) goes on while the decay exceeds this share of the threshold."""
+RIM_GAP_PX = 2.0
+"""Gaps the rim walk crosses (rectified pixels no raw pixel maps to)."""
+RIM_WALK_FRAC = 0.3
+"""The rim walk goes at most this share of the radius (+3 px) beyond the mask."""
+RIM_MAX_BINS = 128
+_NO_ACC = np.zeros(1, dtype=np.float32)
+
+
+def decay_view(state, threshold: float, fraction: float = RIM_LOW_FRACTION) -> tuple | None:
+    """``(acc, width, height, level)`` for :func:`rim_circles`: the decay accumulator of a
+    :class:`~evperiscope.perception.fastdecay.FastDecay` after a window and the accumulator value
+    of ``fraction * threshold`` (the accumulator is time-scaled; no copy is made)."""
+    import math
+
+    if state is None or state.t_end_us is None or state.t_ref_us is None or not state.tau_us or not threshold > 0:
+        return None
+    scale = math.exp(-(state.t_end_us - state.t_ref_us) / state.tau_us)
+    if not scale > 0:
+        return None
+    return state.acc, int(state.width), int(state.height), float(fraction * threshold / scale)
+
+
 @njit(cache=True, nogil=True)
 def _circle3(x1, y1, x2, y2, x3, y3):
     """Circle through three points: (cx, cy, r), r = -1 when they are (nearly) collinear."""
@@ -191,10 +215,70 @@ def _kasa(xs, ys, sel, ox, oy):
 
 
 @njit(cache=True, nogil=True)
-def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c, out_r, out_n, out_rms):
+def _extend_envelope(c, cent, sv, acc, img_w, img_h, level, hx, hy, hd, hb):
+    """Walk each envelope point of cluster ``c`` outward while the decay stays above ``level``.
+
+    The mask's threshold (mean + k std of the whole image) eats into the rim of a disc whose
+    events are sparser (dimmer sky behind it, the lens's edge): the rim is where the events end,
+    not where they drop below the global threshold. Steps of 0.5 px along the ray from the
+    centroid; gaps up to ``RIM_GAP_PX`` (holes of the undistortion table) are crossed; a walk
+    that reaches another cluster's half-plane stops there, one that leaves the image or
+    runs more than ``RIM_WALK_FRAC`` of the radius (+3 px) drops its bin.
+    """
+    k = cent.shape[0]
+    ox = cent[c, 0]
+    oy = cent[c, 1] * sv
+    for j in range(hd.shape[0]):
+        d0 = hd[j]
+        if d0 < 1.0 or hb[j]:
+            continue
+        ux = (hx[j] - ox) / d0
+        uy = (hy[j] - oy) / d0
+        last = d0
+        dmax = d0 + 3.0 + RIM_WALK_FRAC * d0
+        d = d0 + 0.5
+        bad = False
+        while True:
+            if d > dmax:
+                bad = d - last <= RIM_GAP_PX  # still inside: something bright beyond the disc
+                break
+            sx = ox + d * ux
+            sy = oy + d * uy
+            iu = int(np.floor(sx + 0.5))
+            iv = int(np.floor(sy / sv + 0.5))
+            if iu < 0 or iv < 0 or iu >= img_w or iv >= img_h:
+                bad = d - last <= RIM_GAP_PX
+                break
+            dc = (sx - ox) ** 2 + (sy - oy) ** 2
+            other = False
+            for q in range(k):
+                if q != c:
+                    dq = (sx - cent[q, 0]) ** 2 + (sy - cent[q, 1] * sv) ** 2
+                    if dq < dc:
+                        other = True
+            if other:
+                break
+            if acc[iv * img_w + iu] > level:
+                last = d
+            elif d - last > RIM_GAP_PX:
+                break
+            d += 0.5
+        if bad:
+            hb[j] = True
+            continue
+        hx[j] = ox + last * ux
+        hy[j] = oy + last * uy
+        hd[j] = last
+
+
+@njit(cache=True, nogil=True)
+def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, acc, img_w, img_h, level,
+             out_c, out_r, out_n, out_rms):
     """Per cluster: circle through the outer boundary of its mask pixels (see :func:`rim_circles`).
 
-    Rows are scaled by ``sv`` (fx / fy) first, so the fit runs on square pixels.
+    Rows are scaled by ``sv`` (fx / fy) first, so the fit runs on square pixels. ``level`` > 0: each
+    envelope point walks outward along its ray while the decay accumulator ``acc`` (flat,
+    ``img_w`` x ``img_h``) stays above ``level`` and the fit uses those points.
     """
     n = pts.shape[0]
     k = cent.shape[0]
@@ -270,6 +354,8 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c
                 hd[j] = d
                 hx[j] = bx[i]
                 hy[j] = by[i]
+        if level > 0:
+            _extend_envelope(c, cent, sv, acc, img_w, img_h, level, hx, hy, hd, hb)
         ex = np.empty(n_bins)
         ey = np.empty(n_bins)
         ne = 0
@@ -313,6 +399,37 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, out_c
         for j in range(ne):
             hd[j] = abs(np.sqrt((ex[j] - cx) ** 2 + (ey[j] - cy) ** 2) - r)
         spread = 2.0 * np.median(hd[:ne])
+        if level > 0:
+            # the walked envelope is the rim: refine on it
+            sel = np.zeros(ne, np.bool_)
+            used = 0
+            ok = True
+            for it in range(2):
+                tau = max(tau_px, tau_frac * r, spread)
+                used = 0
+                for j in range(ne):
+                    e = np.sqrt((ex[j] - cx) ** 2 + (ey[j] - cy) ** 2) - r
+                    sel[j] = abs(e) <= tau
+                    if sel[j]:
+                        used += 1
+                ncx, ncy, nr = _kasa(ex[:ne], ey[:ne], sel, cx, cy)
+                if nr <= 0:
+                    ok = False
+                    break
+                cx, cy, r = ncx, ncy, nr
+            if not ok:
+                continue
+            ss = 0.0
+            for j in range(ne):
+                if sel[j]:
+                    e = np.sqrt((ex[j] - cx) ** 2 + (ey[j] - cy) ** 2) - r
+                    ss += e * e
+            out_c[c, 0] = cx
+            out_c[c, 1] = cy / sv
+            out_r[c] = r
+            out_n[c] = used
+            out_rms[c] = np.sqrt(ss / max(used, 1))
+            continue
         sel = np.zeros(nb, np.bool_)
         used = 0
         ok = True
@@ -358,7 +475,7 @@ class RimCircles:
 
 def rim_circles(points: np.ndarray, roi: np.ndarray, x0: int, y0: int, centroids: np.ndarray,
                 radius_px: float, tau_px: float = 1.0, tau_frac: float = 0.05, n_bins: int = 48,
-                aspect: float = 1.0) -> RimCircles:
+                aspect: float = 1.0, decay: tuple | None = None) -> RimCircles:
     """Centre and radius of each spinning disc from the outer rim of its mask blob.
 
     The UAV's arms and body hide the inner part of each disc (seen from below),
@@ -377,6 +494,11 @@ def rim_circles(points: np.ndarray, roi: np.ndarray, x0: int, y0: int, centroids
     disc's rim is a circle even when the pixels are not square (a rectification with alpha 0 often
     stretches one axis by several percent; a circle fitted to the visible arc of such an ellipse moves
     its centre by pixels when the body hides part of the disc). Radii are in column pixels.
+
+    ``decay`` = :func:`decay_view` of the window's decay image: each envelope point then walks
+    outward while the decay stays above a fraction of the threshold (where a disc's events are
+    sparse the threshold cuts into its rim unevenly: up to 5 px off-centre at the lens's edge), and
+    the fit uses those points (more angular bins for large discs).
     """
     k = int(centroids.shape[0])
     c = np.full((k, 2), np.nan)
@@ -385,10 +507,17 @@ def rim_circles(points: np.ndarray, roi: np.ndarray, x0: int, y0: int, centroids
     rms = np.full(k, np.nan)
     if points.shape[0] == 0 or roi is None or roi.size == 0:
         return RimCircles(c, r, nr, rms)
+    if decay is not None:
+        acc, w, h, level = decay
+        acc = np.ascontiguousarray(acc).reshape(-1)
+        nbins = max(int(n_bins), min(RIM_MAX_BINS, int(2.0 * radius_px)))
+    else:
+        acc, w, h, level = _NO_ACC, 0, 0, -1.0
+        nbins = int(n_bins)
     _rim_fit(np.ascontiguousarray(points), np.ascontiguousarray(roi), int(x0), int(y0),
              np.ascontiguousarray(centroids, dtype=np.float64), float(radius_px), float(tau_px),
-             float(tau_frac), int(n_bins), float(aspect), c, r, nr, rms)
+             float(tau_frac), nbins, float(aspect), acc, int(w), int(h), float(level), c, r, nr, rms)
     return RimCircles(c, r, nr, rms)
 
 
-__all__ = ["Clusters", "kmeans", "RimCircles", "rim_circles"]
+__all__ = ["Clusters", "kmeans", "RimCircles", "rim_circles", "decay_view"]
