@@ -96,15 +96,18 @@ def disc_bboxes(cam, rotors: list[Rotor], margin_px: int = 2) -> list[tuple[int,
     pts = np.concatenate([(circ * (rt.radius_m * 1.03)) @ rt.R_cam_prop.T + rt.center_cam for rt in rotors])
     uv = cam.project(pts).reshape(len(rotors), 24, 2)
     z = pts[:, 2].reshape(len(rotors), 24)
+    bad = np.any(z <= 0.02, axis=1) | ~np.isfinite(uv).all(axis=(1, 2))
+    lo = np.floor(uv.min(axis=1))
+    hi = np.ceil(uv.max(axis=1))
     out = []
     for k in range(len(rotors)):
-        if np.any(z[k] <= 0.02) or not np.all(np.isfinite(uv[k])):
+        if bad[k]:
             out.append(None)
             continue
-        u0 = max(int(np.floor(uv[k, :, 0].min())) - margin_px, 0)
-        v0 = max(int(np.floor(uv[k, :, 1].min())) - margin_px, 0)
-        u1 = min(int(np.ceil(uv[k, :, 0].max())) + margin_px + 1, cam.width)
-        v1 = min(int(np.ceil(uv[k, :, 1].max())) + margin_px + 1, cam.height)
+        u0 = max(int(lo[k, 0]) - margin_px, 0)
+        v0 = max(int(lo[k, 1]) - margin_px, 0)
+        u1 = min(int(hi[k, 0]) + margin_px + 1, cam.width)
+        v1 = min(int(hi[k, 1]) + margin_px + 1, cam.height)
         out.append((u0, v0, u1, v1) if (u0 < u1 and v0 < v1) else None)
     return out
 

@@ -277,29 +277,36 @@ def render_silhouette(cam, T_cam_obj: np.ndarray, parts: list[Part], margin_px: 
     dense_all, sizes, _ = hit
     pts_all = dense_all @ R.T + t
     uv_all = cam.project(pts_all)
+    # a part is drawn only if all its points are in front of the camera and project (one vectorized test)
+    bad = (pts_all[:, 2] <= 0.02) | ~np.isfinite(uv_all).all(axis=1)
+    bad_part = np.logical_or.reduceat(bad, sizes[:-1])
     polys = []
-    for i, part in enumerate(parts):
-        pts = pts_all[sizes[i]:sizes[i + 1]]
-        uv = uv_all[sizes[i]:sizes[i + 1]]
-        if np.any(pts[:, 2] <= 0.02) or not np.all(np.isfinite(uv)):
-            continue
+    for i in np.flatnonzero(~bad_part):
+        part = parts[i]
         width_px = 0
         if part.ring_width_m > 0:
-            width_px = max(1, int(round(part.ring_width_m * cam.fx / float(pts[:, 2].mean()))))
-        polys.append((uv, width_px))
+            width_px = max(1, int(round(part.ring_width_m * cam.fx / float(pts_all[sizes[i]:sizes[i + 1], 2].mean()))))
+        polys.append((i, width_px))
     if not polys:
         return None
-    allp = np.concatenate([p[0] for p in polys])
-    u0 = max(int(np.floor(allp[:, 0].min())) - margin_px, 0)
-    v0 = max(int(np.floor(allp[:, 1].min())) - margin_px, 0)
-    u1 = min(int(np.ceil(allp[:, 0].max())) + margin_px + 1, cam.width)
-    v1 = min(int(np.ceil(allp[:, 1].max())) + margin_px + 1, cam.height)
+    if len(polys) == len(parts):
+        allp = uv_all
+    else:
+        allp = np.concatenate([uv_all[sizes[i]:sizes[i + 1]] for i, _ in polys])
+    lo = allp.min(axis=0)
+    hi = allp.max(axis=0)
+    u0 = max(int(np.floor(lo[0])) - margin_px, 0)
+    v0 = max(int(np.floor(lo[1])) - margin_px, 0)
+    u1 = min(int(np.ceil(hi[0])) + margin_px + 1, cam.width)
+    v1 = min(int(np.ceil(hi[1])) + margin_px + 1, cam.height)
     if u0 >= u1 or v0 >= v1:
         return None
     canvas = np.zeros((v1 - v0, u1 - u0), np.uint8)
     sh = 4
-    for uv, width_px in polys:
-        q = np.round((uv - [u0, v0]) * (1 << sh)).astype(np.int32).reshape(-1, 1, 2)
+    with np.errstate(invalid="ignore"):  # the points of skipped parts may be NaN
+        q_all = np.round((uv_all - [u0, v0]) * (1 << sh)).astype(np.int32)
+    for i, width_px in polys:
+        q = q_all[sizes[i]:sizes[i + 1]].reshape(-1, 1, 2)
         if width_px:
             cv2.polylines(canvas, [q], True, 255, thickness=width_px, lineType=cv2.LINE_AA, shift=sh)
         else:

@@ -256,7 +256,8 @@ class EventSensor:
             idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv = prop
             n1 = _scan_override(idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv, S0, S1, a_rel, b_rel, ticks_rel,
                                 self.l_ref, self.c_on, self.c_off, self.t_ready, refr,
-                                self.stamp, wid, o_i[:cap1], o_t[:cap1], o_p[:cap1], self.leak_per_us)
+                                self.stamp, wid, o_i[:cap1], o_t[:cap1], o_p[:cap1], self.leak_per_us,
+                                *tick_table(ticks_rel, a_rel, b_rel))
         if scan is None:
             n2 = _scan_slow(S0, S1, a_rel, b_rel, ticks_rel, self.l_ref, self.c_on, self.c_off, self.t_ready,
                             refr, self.stamp, wid, o_i[n1:], o_t[n1:], o_p[n1:], cap2, self.leak_per_us)
@@ -335,6 +336,28 @@ def _first_tick_at_or_after(ticks, t):
         else:
             hi = mid
     return lo
+
+
+def tick_table(ticks: np.ndarray, a: float, b: float) -> tuple[np.ndarray, int]:
+    """Lookup table of :func:`_first_tick_at_or_after` over the integer microseconds of [a, b]:
+    ``tab[ceil(t) - c0]`` is the first tick at or after ``t`` (exact for integer-valued ticks, which
+    the readout clock gives; other ticks get an empty table and the binary search)."""
+    if ticks.shape[0] == 0 or not np.all(ticks == np.floor(ticks)) or not (b - a < 1e6):
+        return np.zeros(0, np.int64), 0
+    c0 = int(np.floor(a))
+    return np.searchsorted(ticks, np.arange(c0, int(np.ceil(b)) + 2, dtype=np.float64), side="left"), c0
+
+
+@njit(cache=True, inline="always")
+def _tick_lookup(tab, c0, ticks, t):
+    if tab.shape[0] == 0:
+        return _first_tick_at_or_after(ticks, t)
+    ci = np.int64(np.ceil(t)) - c0
+    if ci < 0:
+        return 0
+    if ci >= tab.shape[0]:
+        return ticks.shape[0]
+    return tab[ci]
 
 
 @njit(cache=True)
@@ -463,7 +486,7 @@ def _level_at(t, j0, j1, iv_t0, iv_t1, iv_lv, s0, s1, a, b, lk):
 
 @njit(cache=True)
 def _scan_override(idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv, S0, S1, a, b, ticks, lref, con, coff, t_ready, refr,
-                   stamp, wid, o_i, o_t, o_p, leak):
+                   stamp, wid, o_i, o_t, o_p, leak, tick_tab, tab_c0):
     n = 0
     nt = ticks.shape[0]
     cap = o_i.shape[0]
@@ -516,7 +539,7 @@ def _scan_override(idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv, S0, S1, a, b, ticks
                     t = e
             if tc < 0:
                 break
-            k = _first_tick_at_or_after(ticks, tc)
+            k = _tick_lookup(tick_tab, tab_c0, ticks, tc)
             if k >= nt:
                 break
             tt = ticks[k]
