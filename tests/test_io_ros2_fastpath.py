@@ -240,7 +240,8 @@ def test_info_is_cached_until_the_file_changes(tmp_path, monkeypatch):
     p = _write(tmp_path / "c.mcap", [ev[:2500], ev[2500:]], rng)
     scans = []
     real = McapEventSource._array_batches
-    monkeypatch.setattr(McapEventSource, "_array_batches", lambda self, *a: scans.append(1) or real(self, *a))
+    monkeypatch.setattr(McapEventSource, "_array_batches",
+                        lambda self, *a, **kw: scans.append(1) or real(self, *a, **kw))
     src = McapEventSource(p)
     with src:
         first = src.info()
@@ -282,3 +283,26 @@ def test_real_events_as_event_arrays_equal_reference(real_dir, tmp_path):
     got, s_got = _read(p)
     assert ref.shape[0] == ev.shape[0] == 571_266
     assert got.tobytes() == ref.tobytes() == ev.tobytes() and s_got == s_ref
+
+
+def test_chunks_decompressed_ahead_give_the_same_messages(tmp_path):
+    from evperiscope.io.ros2 import Bag
+
+    rng = np.random.default_rng(6)
+    ev = make_events(rng.integers(0, W, 30_000), rng.integers(0, H, 30_000), T0 + np.arange(30_000) * 7,
+                     rng.integers(0, 2, 30_000))
+    p = _write(tmp_path / "ahead.mcap", _odd_packets(ev, rng), rng)  # 64 kB chunks: dozens of them
+
+    def msgs(**kw):
+        with Bag(p) as bag:
+            return [(t, m, ts, bytes(d)) for t, m, ts, d in bag.messages(None, **kw)]
+
+    one = msgs()
+    assert len(one) > 30 and msgs(workers=3) == one
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(p.read_bytes()[: p.stat().st_size // 2])  # truncated: read in order, up to the cut
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with Bag(cut) as bag:
+            part = [(t, m, ts, bytes(d)) for t, m, ts, d in bag.messages(None, workers=3)]
+    assert 0 < len(part) < len(one) and part == one[:len(part)]

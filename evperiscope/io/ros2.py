@@ -32,9 +32,11 @@ other messages by rosbags' serializer.
 
 from __future__ import annotations
 
+import os
 import struct
 import time
 import warnings
+from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -98,31 +100,20 @@ _MSG = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
 
 
-def _chunk_messages(chunk, on_schema, on_channel) -> list[tuple[int, int, memoryview]]:
+def _chunk_messages(chunk, on_schema, on_channel, data=None) -> list[tuple[int, int, memoryview]]:
     """(channel id, log time ns, data) of the message records of an MCAP chunk, in order.
 
     Schema and channel records met inside the chunk go to the callbacks first
-    (parsed by mcap). ``data`` are views into the decompressed chunk.
+    (parsed by mcap). ``data`` are views into the decompressed chunk (pass
+    ``data`` when it is already decompressed, :func:`_decompress`).
     """
     from io import BytesIO
 
     from mcap.data_stream import ReadDataStream
     from mcap.records import Channel, Schema
 
-    if chunk.compression == "zstd":
-        import zstandard
-
-        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
-    elif chunk.compression == "lz4":
-        import lz4.frame
-
-        data = lz4.frame.decompress(chunk.data)
-    elif chunk.compression == "":
-        data = chunk.data
-    else:
-        from mcap.exceptions import UnsupportedCompressionError
-
-        raise UnsupportedCompressionError(chunk.compression)
+    if data is None:
+        data = _decompress(chunk)
     mv = memoryview(data)
     out = []
     pos, size = 0, len(data)
@@ -141,6 +132,49 @@ def _chunk_messages(chunk, on_schema, on_channel) -> list[tuple[int, int, memory
         elif op == _OP_CHANNEL:
             on_channel(Channel.read(ReadDataStream(BytesIO(data[body:pos]))))
     return out
+
+
+def _decompress(chunk) -> bytes:
+    """The records of an MCAP chunk, decompressed (zstd and lz4 release the GIL)."""
+    if chunk.compression == "zstd":
+        import zstandard
+
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = chunk.data
+    else:
+        from mcap.exceptions import UnsupportedCompressionError
+
+        raise UnsupportedCompressionError(chunk.compression)
+    return data
+
+
+def _read_ahead(records, workers: int, depth: int = 4):
+    """``(record, decompressed chunk or None)`` of an MCAP record stream, chunks decompressed ``depth``
+    ahead by ``workers`` threads (in order; for intact files, where no record can fail half-way)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from mcap.records import Chunk
+
+    pending: deque = deque()
+    with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="evperiscope-zstd") as pool:
+        try:
+            for rec in records:
+                pending.append((rec, pool.submit(_decompress, rec) if isinstance(rec, Chunk) else None))
+                if len(pending) > depth:
+                    r, fut = pending.popleft()
+                    yield r, None if fut is None else fut.result()
+            while pending:
+                r, fut = pending.popleft()
+                yield r, None if fut is None else fut.result()
+        finally:
+            for _, fut in pending:
+                if fut is not None:
+                    fut.cancel()
 
 
 class _LimitedReader:
@@ -228,11 +262,12 @@ class _McapFile:
         return self._topics
 
     def messages(self, topics: set[str] | None, _scan: bool = False,
-                 start_ns: int | None = None) -> Iterator[tuple[str, str, int, bytes]]:
+                 start_ns: int | None = None, workers: int = 1) -> Iterator[tuple[str, str, int, bytes]]:
         """(topic, msgtype, log_time_ns, cdr bytes) in file order.
 
         ``start_ns``: skip messages logged before it, through the chunk index
         (intact files with a summary only; otherwise every message is read).
+        ``workers`` > 1: chunks of an intact file are decompressed a few ahead by that many threads.
         """
         if start_ns is not None and not _scan and self.valid_end >= self.size:
             seeking = self._seek_messages(topics, start_ns)
@@ -269,11 +304,16 @@ class _McapFile:
             # message records inside each chunk are split here with struct, ~20x faster than
             # mcap's per-field record parsing (which costs tens of microseconds per message)
             records = StreamReader(fh, skip_magic=False, emit_chunks=True).records
+            if workers > 1 and self.valid_end >= self.size:
+                records = _read_ahead(records, int(workers))
+            else:
+                records = ((r, None) for r in records)
             pos_ok = 0
             while True:
                 try:
-                    rec = next(records)
-                    inner = _chunk_messages(rec, on_schema, on_channel) if isinstance(rec, Chunk) else None
+                    rec, unzipped = next(records)
+                    inner = _chunk_messages(rec, on_schema, on_channel, unzipped) if isinstance(rec, Chunk) \
+                        else None
                 except StopIteration:
                     break
                 except errors:
@@ -398,11 +438,15 @@ class Bag:
                     merged[t.name] = TopicInfo(t.name, t.msgtype, t.count)
         return list(merged.values())
 
-    def messages(self, topics: set[str] | None = None,
-                 start_ns: int | None = None) -> Iterator[tuple[str, str, int, bytes]]:
-        """(topic, msgtype, log_time_ns, cdr bytes); ``start_ns`` skips messages logged before it."""
+    def messages(self, topics: set[str] | None = None, start_ns: int | None = None,
+                 workers: int = 1) -> Iterator[tuple[str, str, int, bytes]]:
+        """(topic, msgtype, log_time_ns, cdr bytes); ``start_ns`` skips messages logged before it;
+        ``workers`` > 1 decompresses MCAP chunks ahead in that many threads."""
         for f in self.files:
-            yield from f.messages(topics, start_ns=start_ns)
+            if isinstance(f, _McapFile):
+                yield from f.messages(topics, start_ns=start_ns, workers=workers)
+            else:
+                yield from f.messages(topics, start_ns=start_ns)
 
     def truncation(self) -> dict | None:
         """How much was lost if a storage file was cut (None when intact or not yet read)."""
@@ -575,8 +619,8 @@ class _Ros2EventSource(EventSource):
         return self.bag
 
     # ------------------------------------------------------------ streaming
-    def _array_batches(self, stop_after_us: int | None = None,
-                       start_ns: int | None = None) -> Iterator[tuple[np.ndarray, bool, int]]:
+    def _array_batches(self, stop_after_us: int | None = None, start_ns: int | None = None,
+                       workers: int = 1) -> Iterator[tuple[np.ndarray, bool, int]]:
         """EventArray topics: ``(events, sorted, n_outside)`` batches of about ``batch_events`` (file order).
 
         Each message is decoded and clipped to the sensor in one compiled pass
@@ -595,7 +639,7 @@ class _Ros2EventSource(EventSource):
         fill = oob = 0
         ordered = True
         first = last = 0
-        for _, msgtype, _, data in bag.messages({self.topic}, start_ns=start_ns):
+        for _, msgtype, _, data in bag.messages({self.topic}, start_ns=start_ns, workers=workers):
             if msgtype != self.msgtype:
                 raise InputError(f"topic {self.topic} changes message type to {msgtype!r}")
             layout = layout_of(data)
@@ -792,7 +836,12 @@ class _Ros2EventSource(EventSource):
         self.decoder = _EventDecoder(self.msgtype)
         n = n_on = 0
         t0 = t1 = None
-        batches = prefetch(self._array_batches) if self._threaded() else self._array_batches()
+        # nothing else runs meanwhile: decompress on every core
+        workers = max(1, min(4, os.cpu_count() or 1)) if self._threaded() else 1
+
+        def make():
+            return self._array_batches(workers=workers)
+        batches = prefetch(make) if self._threaded() else make()
         try:
             for batch, ordered, oob in batches:
                 self.stats.out_of_bounds += oob
