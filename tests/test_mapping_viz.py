@@ -186,3 +186,32 @@ def test_only_the_bridge_imports_rerun():
     code = "import evperiscope.viz.map_logger, sys; print('rerun' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=root.parent).stdout.strip() == "False"
+
+
+def test_eval_mapping_records_the_periscope_map_incrementally_with_frustum_and_trajectories(tmp_path):
+    from evperiscope.eval.mapping import run_orchard
+    from evperiscope.sim.world import Tree, World
+
+    world = World(trees=(Tree(3.0, 1.5), Tree(3.0, -1.5)), bounds=(-1.0, 7.0, -4.0, 4.0),
+                  ugv_start=(0.0, 0.0, 0.0), drive_path=((0.0, 0.0), (6.0, 0.0)))
+    path = tmp_path / "orchard.rrd"
+    feed = MapFeed(RerunObserver(path, image_every=10), name="mapping test")
+    try:
+        res = run_orchard(world=world, max_steps=60, lidars=(), observer=feed.observer, observe_map="truth")
+    finally:
+        feed.close()
+    frames = res["_meta"]["frames"]
+    assert frames == 6
+    ents = read_entities(path)
+    tiles = {e: d for e, d in ents.items() if e.startswith(TILE)}
+    assert tiles  # the trees / floor in the 2 m tiles of the recorded map
+    sent = sum(len(d["rows"]) for d in tiles.values())
+    # incremental: fewer tile messages than re-sending every tile at every frame
+    assert sent < frames * len(tiles)
+    # the last logged content of every tile is the final map's occupied voxels of that tile
+    m = res["maps"]["EVPeriscope (truth)"]
+    n_final = sum(len(r["Boxes3D:centers"]) for d in tiles.values() for r in d["rows"][-1:] if "Boxes3D:centers" in r)
+    assert n_final == m.occupied_count()
+    assert DEPTH_CAM in ents and len(ents[UAV_WORLD]["rows"]) == frames
+    assert len(ents[TRAJ_UGV]["rows"][-1]["LineStrips3D:strips"][0]) >= 2
+    assert len(ents[TRAJ_UAV]["rows"][-1]["LineStrips3D:strips"][0]) >= 2
