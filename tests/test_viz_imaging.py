@@ -54,3 +54,38 @@ def test_decay_jpeg_reuses_buffers_and_matches_the_plain_encoder():
     big = _snapshots(rng, 1, 128, 96)[0]  # a new size: new buffers
     assert enc.image(big).shape == (96, 128, 3)
     assert enc.encode(None) is None
+
+
+def test_decay_source_prefers_a_cheap_capture_and_scans_later():
+    from evperiscope.viz.imaging import decay_source
+
+    scans = []
+
+    class Captured:  # pixels scanned only when read (on the image worker)
+        width, height = 8, 4
+
+        @property
+        def idx(self):
+            scans.append("idx")
+            return np.array([1, 9], np.int32)
+
+        @property
+        def val(self):
+            return np.array([1.0, 0.5], np.float32)
+
+    class State:
+        k = 3
+
+        def snapshot(self):
+            raise AssertionError("the dense scan runs on the run loop's thread")
+
+        def capture(self):
+            return Captured()
+
+    result = SimpleNamespace(_decay=None, _snapshot=SimpleNamespace(state=State(), k=3))
+    src = decay_source(result)
+    assert scans == []  # nothing scanned yet
+    u8 = decay_u8_from(src)
+    assert scans and u8.shape == (4, 8) and u8.reshape(-1)[1] == 255 and u8.reshape(-1)[9] == 128
+    stale = SimpleNamespace(_decay=None, _snapshot=SimpleNamespace(state=State(), k=2))  # the pipeline moved on
+    assert decay_source(stale) is None

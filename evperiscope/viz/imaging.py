@@ -54,6 +54,11 @@ def decay_source(result):
         if state is not None and getattr(state, "k", None) == getattr(snap, "k", object()) \
                 and callable(getattr(state, "snapshot", None)):
             try:
+                # a state may offer a cheaper ``capture()``: a copy now, the pixel scan later (on the
+                # viewer's thread) when its ``idx`` / ``val`` are read; ``width`` / ``height`` as a snapshot
+                capture = getattr(state, "capture", None)
+                if callable(capture):
+                    return capture()
                 snap = state.snapshot()
             except Exception:  # noqa: BLE001 - any surprise: use the public dense image below
                 snap = None
