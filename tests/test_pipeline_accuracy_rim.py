@@ -138,3 +138,87 @@ def test_ekf_on_rim_centres_recovers_the_pose_the_hub_model_shifts(compiled):
     e_hub = np.abs(est[0.0][:6] - truth[:6])
     assert np.all(np.degrees(e_rim[3:6]) < 0.05) and np.all(e_rim[:3] < 1e-4), e_rim
     assert e_hub[:2].max() > 5 * max(e_rim[:2].max(), 1e-5), e_hub  # the hub model moves the UAV instead
+
+
+def _ellipse_discs(centres, radius, stretch_v, shape):
+    """Discs seen through non-square pixels (rows ``stretch_v`` times taller), the inner part hidden."""
+    h, w = shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    vs = vv / stretch_v  # square-pixel coordinates of each pixel
+    m = np.zeros(shape, np.uint8)
+    sq = np.asarray(centres, dtype=float) * [1.0, 1.0 / stretch_v]
+    mid = sq.mean(axis=0)
+    for c in sq:
+        d = np.hypot(uu - c[0], vs - c[1])
+        out = (c - mid) / np.linalg.norm(c - mid)
+        s = (uu - c[0]) * out[0] + (vs - c[1]) * out[1]
+        disc = (d <= radius) & (s > -0.3 * radius) & (d > 0.15 * radius)
+        m[disc] = 255
+    return m, cv2.findNonZero(m).reshape(-1, 2)
+
+
+def test_rim_fit_on_non_square_pixels_needs_the_aspect():
+    # a rectification with alpha 0 often stretches one axis (the unseen lens: fy / fx = 1.097)
+    stretch = 1.097
+    centres = np.array([[80.0, 80.0], [200.0, 85.0], [205.0, 215.0], [75.0, 210.0]])
+    mask, pts = _ellipse_discs(centres, 30.0, stretch, (300, 290))
+    cent = _centroids(pts, centres)
+    plain = rim_circles(pts, mask, 0, 0, cent, 50.0)
+    fixed = rim_circles(pts, mask, 0, 0, cent, 50.0, aspect=1.0 / stretch)
+    e_plain = np.linalg.norm(plain.centers - centres, axis=1)
+    e_fixed = np.linalg.norm(fixed.centers - centres, axis=1)
+    assert e_plain.max() > 1.0, e_plain  # a circle through part of the ellipse is off by pixels
+    assert e_fixed.max() < 0.4, e_fixed
+    assert np.all(np.abs(fixed.radii - 30.0) < 1.0)
+
+
+def test_rim_fit_ignores_the_image_border_that_cuts_a_disc():
+    centres = np.array([[60.0, 60.0], [160.0, 60.0], [160.0, 136.0], [60.0, 150.0]])
+    mask, pts = _mask_of_discs(centres, 28.0, hide_inner=True, shape=(220, 230))
+    # the image ends at row 160: disc 3 loses its lower part; the box ends there too (no margin)
+    mask = mask[:160]
+    pts = pts[pts[:, 1] < 160]
+    cent = _centroids(pts, centres)
+    rc = rim_circles(pts, mask, 0, 0, cent, 45.0)
+    err = np.linalg.norm(rc.centers - centres, axis=1)
+    assert err[3] < 0.5 and err[2] < 0.5, err
+    # the same pixels with background below them (a real edge of the blob): the straight cut is taken
+    # for rim and the circle moves, which is what the border rule avoids
+    padded = np.vstack([mask, np.zeros((8, mask.shape[1]), np.uint8)])
+    rc_pad = rim_circles(pts, padded, 0, 0, cent, 45.0)
+    assert np.linalg.norm(rc_pad.centers[3] - centres[3]) > 1.0
+
+
+def test_rim_walk_reaches_the_rim_the_global_threshold_ate_into():
+    shape = (240, 320)
+    h, w = shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    centres = np.array([[90.0, 70.0], [230.0, 72.0], [228.0, 170.0], [92.0, 168.0]])
+    radius = 34.0
+    acc = np.zeros(shape, np.float32)
+    mid = centres.mean(axis=0)
+    for c in centres:
+        d = np.hypot(uu - c[0], vv - c[1])
+        out = (c - mid) / np.linalg.norm(c - mid)
+        s = (uu - c[0]) * out[0] + (vv - c[1]) * out[1]
+        disc = (d <= radius) & (s > -0.5 * radius) & (d > 0.15 * radius)
+        acc[disc] = 10.0
+        # the outer crescent has sparser events (dimmer sky, the lens's edge): below the threshold
+        acc[disc & (d > radius - 5) & (s > 0.3 * radius)] = 4.0
+        acc[disc & (d > radius - 2.5) & (s > 0.5 * radius)] = 2.5
+    thr = 7.0
+    mask = np.where(acc > thr, 255, 0).astype(np.uint8)
+    pts = cv2.findNonZero(mask).reshape(-1, 2)
+    cent = _centroids(pts, centres)
+    eroded = rim_circles(pts, mask, 0, 0, cent, 55.0)
+    walked = rim_circles(pts, mask, 0, 0, cent, 55.0, decay=(acc.ravel(), w, h, 0.3 * thr))
+    e0 = np.linalg.norm(eroded.centers - centres, axis=1)
+    e1 = np.linalg.norm(walked.centers - centres, axis=1)
+    assert e0.min() > 1.0, e0  # the mask's rim is pulled inward on one side
+    assert e1.max() < 0.5, e1
+    assert np.all(np.abs(walked.radii - radius) < 1.0)
+    # a bright neighbour right beyond the rim does not drag the walk along: that bin is dropped
+    acc2 = acc.copy()
+    acc2[(np.abs(uu - centres[0, 0]) < 2) & (vv < centres[0, 1] - radius) & (vv > centres[0, 1] - radius - 30)] = 10.0
+    walked2 = rim_circles(pts, mask, 0, 0, cent, 55.0, decay=(acc2.ravel(), w, h, 0.3 * thr))
+    assert np.linalg.norm(walked2.centers[0] - centres[0]) < 0.5
