@@ -180,13 +180,16 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
         nc = _scatter_raw(acc, flag, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height)
     else:
         nc = _scatter(acc, flag, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height)
-    # running sums and new live pixels, once per touched pixel (not per event)
+    # running sums and new live pixels, once per touched pixel (not per event); the touched pixels' peak
+    amax = 0.0
     for q in range(nc):
         j = cand[q]
         a = np.float64(old[q])
         an = np.float64(acc[j])
         s1 += an - a
         s2 += an * an - a * a
+        if an > amax:
+            amax = an
         f = flag[j]
         if (f & LIVE) == 0:
             flag[j] = f | LIVE
@@ -242,17 +245,22 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
             flag[j] = f | TOUCHED
             cand[nc] = j
             nc += 1
-    vmax = 0.0
-    for q in range(nc):
-        v = np.float64(acc[cand[q]]) * scale
-        if v > vmax:
-            vmax = v
+            a = np.float64(acc[j])
+            if a > amax:
+                amax = a
+    vmax = amax * scale  # (a touched pixel that died in the bucket above holds at most the floor)
     thr = mean + k_std * std
     if vmax > 0 and thr > peak_frac * vmax:
         thr = peak_frac * vmax
     full = thr_prev <= 0.0 or thr < thr_prev * math.exp(-w_us / tau_us) * 0.999
     na = 0
+    u0 = width
+    v0 = height
+    u1 = -1
+    v1 = -1
     if full:
+        for q in range(nc):
+            flag[cand[q]] &= LIVE
         npix = width * height
         vmax2 = 0.0
         for j in range(npix):
@@ -268,28 +276,28 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
             if (flag[j] & LIVE) and np.float64(acc[j]) * scale > thr:
                 above[na] = j
                 na += 1
+                v = j // width
+                u = j - v * width
+                u0 = min(u0, u)
+                u1 = max(u1, u)
+                v0 = min(v0, v)
+                v1 = max(v1, v)
     else:
+        # one pass: above the threshold, its bounding box, and the touched marks cleared
         for q in range(nc):
             j = cand[q]
+            flag[j] &= LIVE
             if np.float64(acc[j]) * scale > thr:
                 above[na] = j
                 na += 1
-    for q in range(nc):  # the window is done: clear the touched marks
-        flag[cand[q]] &= LIVE
+                v = j // width
+                u = j - v * width
+                u0 = min(u0, u)
+                u1 = max(u1, u)
+                v0 = min(v0, v)
+                v1 = max(v1, v)
     if na == 0:
         return n_live, mean, std, vmax, thr, 0, 0, 0, np.zeros((0, 0), dtype=np.uint8), full
-    u0 = width
-    v0 = height
-    u1 = -1
-    v1 = -1
-    for q in range(na):
-        j = above[q]
-        v = j // width
-        u = j - v * width
-        u0 = min(u0, u)
-        u1 = max(u1, u)
-        v0 = min(v0, v)
-        v1 = max(v1, v)
     x0 = max(0, u0 - margin)
     y0 = max(0, v0 - margin)
     x1 = min(width, u1 + margin + 1)
