@@ -63,6 +63,30 @@ def test_pnp_rejects_implausible_first_poses():
     assert first_pose(_project(T), B, K, 20.0, 0.0, 5.0)[0] is None
 
 
+def test_first_pose_turns_a_front_rear_exchanged_ordering_around():
+    rng = np.random.default_rng(5)
+    swap = np.array([2, 3, 0, 1])
+    turned = kept = 0
+    for z in (0.5, 1.0, 1.5, 2.5):
+        for _ in range(15):
+            yaw = rng.uniform(-np.pi, np.pi)
+            T = T_from_pose(rng.normal(0, 0.05) * z, rng.normal(0, 0.05) * z, z, rng.normal(0, 0.04),
+                            rng.normal(0, 0.04), yaw)
+            uv = _project(T) + rng.normal(0, 0.3, (4, 2))
+            for order in (np.arange(4), swap):
+                T_est, why = first_pose(uv[order], B, K, 20.0, 0.0, 5.0)
+                assert T_est is not None, why
+                e_yaw = abs(np.degrees(wrap_angle(pose_from_T(T_est)[5] - yaw)))
+                assert e_yaw < 5.0, (z, order, why)
+                turned += "exchanged" in why
+                kept += "exchanged" not in why
+    assert turned == 60 and kept == 60  # every exchanged input turned, no right one touched
+    # without the check the exchanged ordering gives the pose 180 degrees off
+    T = T_from_pose(0.0, 0.0, 1.5, 0.0, 0.0, 0.4)
+    T_bad, _ = first_pose(_project(T)[swap], B, K, 20.0, 0.0, 5.0, check_swap=False)
+    assert T_bad is None or abs(np.degrees(wrap_angle(pose_from_T(T_bad)[5] - 0.4))) > 90
+
+
 def test_ordering_is_correct_under_every_yaw():
     rng = np.random.default_rng(2)
     for yaw_deg in range(0, 360, 3):

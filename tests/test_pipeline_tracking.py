@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -147,3 +149,29 @@ def test_default_camera_pipeline_rejects_a_non_camera():
     with pytest.raises(CalibrationError):
         Pipeline(Config(), "not a camera")  # type: ignore[arg-type]
     assert Pipeline(Config(), default_camera()).camera.width == 640
+
+
+REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+
+
+@pytest.mark.parametrize("rel", ["ros2_event_camera/test_events_1/test_events_1.db3",
+                                 "dvxplorer_aedat4/dvxplorer_320x240_person.aedat4"])
+def test_real_recordings_of_a_person_give_no_pose(rel):
+    """A moving person (and a flickering background) makes blobs, never a quadrotor pose."""
+    from evperiscope.events import iter_windows
+    from evperiscope.io.base import open_source
+
+    path = REAL / rel
+    if not path.exists():
+        pytest.skip(f"real recording {path} is absent (the shared test data folder is not mounted)")
+    pl = Pipeline(Config(), default_camera())
+    n = valid = blobs = 0
+    with open_source(path) as src:
+        for w in iter_windows(src.chunks()):
+            r = pl.step(w)
+            n += 1
+            valid += int(r.pose_valid)
+            blobs += int(np.isfinite(r.raw_centroids).all())
+    assert n > 100
+    assert blobs > 0.2 * n  # the detector does see four clusters in it ...
+    assert valid == 0  # ... and the plausibility checks reject every pose

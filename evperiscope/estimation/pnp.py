@@ -51,10 +51,56 @@ def plausible(T: np.ndarray, max_tilt_deg: float, min_alt_m: float, max_alt_m: f
     return bool(abs(roll) <= lim and abs(pitch) <= lim and min_alt_m <= z <= max_alt_m and z > 0)
 
 
+SWAP_4 = np.array([2, 3, 0, 1])
+"""Front and rear exchanged (FL<->RR, FR<->RL): the ordering a 180 degree yaw error makes."""
+SWAP_MARGIN_PX = 0.5
+"""The front/rear-exchanged ordering replaces the given one only when its reprojection error is this much
+(and a third) lower."""
+
+
 def first_pose(img_pts: np.ndarray, obj_pts: np.ndarray, K: np.ndarray, max_tilt_deg: float = 20.0,
-               min_alt_m: float = 0.0, max_alt_m: float = 5.0, tie_px: float = 0.5
+               min_alt_m: float = 0.0, max_alt_m: float = 5.0, tie_px: float = 0.5, check_swap: bool = True
                ) -> tuple[np.ndarray | None, str]:
-    """The first pose (T_cam_body) or None, with a one-line reason."""
+    """The first pose (T_cam_body) or None, with a one-line reason.
+
+    ``check_swap`` (4 rotors): the ordering with front and rear exchanged is solved too; when its best
+    plausible pose reprojects clearly better (:data:`SWAP_MARGIN_PX`), that pose is returned (it is the
+    given ordering's pose turned by 180 degrees of yaw, so the hand-over never starts reversed).
+    """
+    T, why, err = _first_pose(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie_px)
+    img = np.asarray(img_pts, dtype=np.float64)
+    if not check_swap or img.shape[0] != 4 or not np.all(np.isfinite(img)):
+        return T, why
+    Ts, why_s, err_s = _first_pose(img[SWAP_4], obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie_px)
+    if T is None or Ts is None:
+        # (when only the exchanged ordering is plausible, the evidence is too weak to turn the frame:
+        # far away noise alone makes either ordering implausible now and then)
+        return T, why
+    if err_s < err - max(SWAP_MARGIN_PX, err / 3.0):
+        # the pose of the body with image point SWAP_4[i] as propeller i: the EKF predicts (and the
+        # association then assigns) the propellers that way round from the next window on
+        return Ts, f"{why_s}; front/rear exchanged (reprojection {err_s:.2f} px vs {err:.2f} px)"
+    return T, why
+
+
+def _first_pose(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie_px):
+    """(T or None, reason, rms reprojection error px of T or inf)."""
+    T, why = _first_pose_one(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie_px)
+    if T is None:
+        return None, why, math.inf
+    return T, why, reprojection_rms(T, img_pts, obj_pts, K)
+
+
+def reprojection_rms(T: np.ndarray, img_pts: np.ndarray, obj_pts: np.ndarray, K: np.ndarray) -> float:
+    """RMS pixel distance between ``img_pts`` and the body points ``obj_pts`` projected with ``T`` (pinhole K)."""
+    P = np.asarray(obj_pts, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    if np.any(P[:, 2] <= 1e-9):
+        return math.inf
+    uv = np.stack([K[0, 0] * P[:, 0] / P[:, 2] + K[0, 2], K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]], axis=1)
+    return float(np.sqrt(np.mean(np.sum((uv - np.asarray(img_pts, dtype=np.float64)) ** 2, axis=1))))
+
+
+def _first_pose_one(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie_px):
     cands = ippe_candidates(img_pts, obj_pts, K)
     if not cands:
         return None, "PnP failed"
@@ -100,4 +146,4 @@ def position_from_spacing(img_pts: np.ndarray, rotor_body: np.ndarray, K: np.nda
     return np.array([(c[0] - K[0, 2]) * z / K[0, 0], (c[1] - K[1, 2]) * z / K[1, 1], z])
 
 
-__all__ = ["ippe_candidates", "plausible", "first_pose", "iterative_pose", "position_from_spacing"]
+__all__ = ["ippe_candidates", "plausible", "first_pose", "reprojection_rms", "SWAP_4", "iterative_pose", "position_from_spacing"]
