@@ -35,6 +35,7 @@ Parameter values and where they come from (see :class:`SensorParams`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -348,18 +349,6 @@ def tick_table(ticks: np.ndarray, a: float, b: float) -> tuple[np.ndarray, int]:
     return np.searchsorted(ticks, np.arange(c0, int(np.ceil(b)) + 2, dtype=np.float64), side="left"), c0
 
 
-@njit(cache=True, inline="always")
-def _tick_lookup(tab, c0, ticks, t):
-    if tab.shape[0] == 0:
-        return _first_tick_at_or_after(ticks, t)
-    ci = np.int64(np.ceil(t)) - c0
-    if ci < 0:
-        return 0
-    if ci >= tab.shape[0]:
-        return ticks.shape[0]
-    return tab[ci]
-
-
 @njit(cache=True)
 def _ramp_crossing(s0, s1, a, b, lo, hi, lref, con, coff):
     """First t in [lo, hi] where the ramp S(t) crosses lref +- threshold; (t, pol) or (-1, 0)."""
@@ -489,6 +478,7 @@ def _scan_override(idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv, S0, S1, a, b, ticks
                    stamp, wid, o_i, o_t, o_p, leak, tick_tab, tab_c0):
     n = 0
     nt = ticks.shape[0]
+    n_tab = tick_tab.shape[0]
     cap = o_i.shape[0]
     for q in range(idx.shape[0]):
         p = idx[q]
@@ -539,7 +529,11 @@ def _scan_override(idx, n_iv, iv_start, iv_t0, iv_t1, iv_lv, S0, S1, a, b, ticks
                     t = e
             if tc < 0:
                 break
-            k = _tick_lookup(tick_tab, tab_c0, ticks, tc)
+            if n_tab:  # the first tick at or after tc (see tick_table)
+                ci = math.ceil(tc) - tab_c0
+                k = tick_tab[ci] if 0 <= ci < n_tab else (0 if ci < 0 else nt)
+            else:
+                k = _first_tick_at_or_after(ticks, tc)
             if k >= nt:
                 break
             tt = ticks[k]
