@@ -45,11 +45,16 @@ def tile_update(vmap, stats=None, tile_m: float = 2.0) -> dict[str, Any] | None:
                                   np.asarray(stats.became_free, np.int64)])
         if changed.size == 0:
             return None
-        tiles = np.unique(vmap.unravel(changed)[:, :2] // per, axis=0)
-    occ_all = vmap.occupied()
+        # tile of each changed voxel from its linear index (x-major: i = x * ny * nz + y * nz + z), one 1D unique
+        nx, ny, nz = vmap.shape
+        x, rest = np.divmod(changed, ny * nz)
+        nty = -(-ny // per)
+        keys = np.unique((x // per) * nty + (rest // nz) // per)
+        tiles = np.stack(np.divmod(keys, nty), axis=1)
+    thr = vmap.config.occupied_logodds
     out: dict[tuple[int, int], np.ndarray] = {}
     for ti, tj in tiles:
-        idx = np.argwhere(occ_all[ti * per:(ti + 1) * per, tj * per:(tj + 1) * per])
+        idx = np.argwhere(vmap.logodds[ti * per:(ti + 1) * per, tj * per:(tj + 1) * per] > thr)  # this tile only
         idx[:, 0] += ti * per
         idx[:, 1] += tj * per
         out[(int(ti), int(tj))] = vmap.centers(idx).astype(np.float32)

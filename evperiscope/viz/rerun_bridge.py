@@ -261,11 +261,19 @@ UAV_TRAJ_COLOR = (255, 170, 30)
 UGV_TRAJ_COLOR = (90, 160, 255)
 
 
+def _height_u8(z: np.ndarray, z_min: float, z_max: float) -> np.ndarray:
+    return (np.clip((np.asarray(z, dtype=np.float64) - z_min) / (z_max - z_min), 0.0, 1.0) * 255).astype(np.uint8)
+
+
+_TURBO_RGB = cv2.applyColorMap(np.arange(256, dtype=np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO).reshape(-1, 3)[:, ::-1]
+# the same colours packed as 0xRRGGBBAA: Rerun takes them without a per-call conversion
+_TURBO_RGBA = ((_TURBO_RGB[:, 0].astype(np.uint32) << 24) | (_TURBO_RGB[:, 1].astype(np.uint32) << 16)
+               | (_TURBO_RGB[:, 2].astype(np.uint32) << 8) | np.uint32(255))
+
+
 def height_colors(z: np.ndarray, z_min: float = 0.0, z_max: float = 4.0) -> np.ndarray:
     """(N, 3) uint8 RGB turbo colours of heights on a fixed scale (colours stay put as the map grows)."""
-    zn = np.clip((np.asarray(z, dtype=np.float64) - z_min) / (z_max - z_min), 0.0, 1.0)
-    c = cv2.applyColorMap((zn * 255).astype(np.uint8).reshape(-1, 1), cv2.COLORMAP_TURBO).reshape(-1, 3)
-    return c[:, ::-1].copy()
+    return _TURBO_RGB[_height_u8(z, z_min, z_max)]
 
 
 def _xyz(path, z: float) -> np.ndarray:
@@ -342,8 +350,8 @@ class MapLayer:
             if len(c) == 0:
                 rec.log(path, rr.Clear(recursive=False))
             else:
-                rec.log(path, rr.Boxes3D(centers=c, half_sizes=half, colors=height_colors(c[:, 2], *self.z_range),
-                                         fill_mode="solid"))
+                rec.log(path, rr.Boxes3D(centers=c, half_sizes=half, fill_mode="solid",
+                                         colors=_TURBO_RGBA[_height_u8(c[:, 2], *self.z_range)]))
         self.tiles_sent += len(tiles)
         self.tile_updates += 1
         return len(tiles)
