@@ -181,3 +181,62 @@ def test_a_seek_backwards_starts_a_fresh_image():
                   PEAK_FRACTION, 7)
         S = ref.window(w.events, w.t0_us, w.t1_us)
     _check_image(fd.snapshot().image().astype(np.float64), S, pc.nonzero_floor)
+
+
+def test_death_buckets_hold_every_pixel_of_the_image_alive_at_once():
+    """Every pixel live (full-frame bursts at several levels), then all dying: the chunked death buckets
+    never run out of chunks and the live set follows the dense reference window by window."""
+    W, H = 640, 480
+    fd = FastDecay(W, H)
+    ref = DenseReference(W, H, None, 1e-3, 20.0)
+    rng = np.random.default_rng(11)
+    yy, xx = np.mgrid[0:H, 0:W]
+    t0 = 1_700_000_000_000_000
+    for k in range(100):  # the last burst's pixels live up to ~180 ms = 36 windows
+        a, b = t0 + k * 5000, t0 + (k + 1) * 5000
+        if k < 6 or 40 <= k < 43:  # a burst: every pixel, 1-3 events each (lifetimes spread over many buckets)
+            reps = rng.integers(1, 4, W * H)
+            x = np.repeat(xx.ravel(), reps)
+            y = np.repeat(yy.ravel(), reps)
+            ev = np.zeros(x.size, dtype=EVENT_DTYPE)
+            ev["x"], ev["y"] = x, y
+            ev["t"] = np.sort(rng.integers(a, b, x.size))
+        else:
+            ev = np.zeros(0, dtype=EVENT_DTYPE)
+        fd.window(ev, a, b, 20.0, None, 1e-3, 1.0, PEAK_FRACTION, 7)
+        S = ref.window(ev, a, b)
+        n_ref = int(np.count_nonzero(S))
+        # float32 vs float64 at the floor: a handful of pixels may go either way
+        assert abs(fd.n_live - n_ref) <= max(2, n_ref // 10000), (k, fd.n_live, n_ref)
+        assert fd.meta[0] >= 0
+    assert fd.n_live == 0 and int(np.count_nonzero(fd.flag)) == 0
+
+
+def test_compiled_ekf_step_equals_filterpy():
+    """One predict + update of the compiled kernels against filterpy's ExtendedKalmanFilter (the reference
+    path, ``compiled=False``): same state and covariance to 1e-9, with 4 or 3 propellers and the level prior."""
+    from evperiscope.estimation.ekf import PoseEKF, hx, state_from_T
+
+    pl = Pipeline()
+    B, K = pl.config.geometry.rotor_positions_body, pl.camera.K_rect
+    rng = np.random.default_rng(21)
+    for trial in range(40):
+        T = T_from_pose(*rng.normal(0, 0.2, 2), rng.uniform(0.5, 6.0), *rng.normal(0, 0.1, 2), rng.uniform(-3, 3))
+        x0 = state_from_T(T)
+        x0[6:] = rng.normal(0, 0.1, 6)
+        fast, ref = PoseEKF(B, K, compiled=True), PoseEKF(B, K, compiled=False)
+        A = rng.normal(0, 0.05, (12, 12))
+        P0 = A @ A.T + np.eye(12) * 1e-3
+        for f in (fast, ref):
+            f.initialize(x0, 0)
+            f.kf.P = P0.copy()
+        sel = np.arange(4) if trial % 2 else np.sort(rng.choice(4, 3, replace=False))
+        dt_us = int(rng.integers(3000, 7000))
+        z = hx(x0, np.ascontiguousarray(B), sel, K).reshape(-1, 2) + rng.normal(0, 1.0, (sel.size, 2))
+        prior = 0.05 if trial % 3 == 0 else 0.0
+        for f in (fast, ref):
+            f.predict(dt_us)
+            f.update(z, sel, prior)
+        np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(fast.P, ref.P, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(fast.T_cam_body(), ref.T_cam_body(), rtol=0, atol=1e-12)
