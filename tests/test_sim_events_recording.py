@@ -68,3 +68,18 @@ def test_cli_overrides_fields_and_geometry(tmp_path):
     r = subprocess.run([sys.executable, "-m", "evperiscope", "simulate", "hover-2m", "--out", str(out),
                         "--set", "altitude=3"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 1 and len(r.stderr.strip().splitlines()) == 1 and "altitude_m" in r.stderr
+
+
+def test_bench_sim_reports_speed_and_checks_the_baseline_tree(tmp_path):
+    import argparse
+
+    import pytest
+
+    from evperiscope.bench import sim as bench
+    from evperiscope.errors import InputError
+
+    r = bench.measure("hover-6m", 0.02, seed=0, write=False)
+    assert r["events"] > 0 and r["x_rt_cpu"] > 0 and r["off_x_rt_cpu"] > 0 and "write_x_rt_cpu" not in r
+    args = argparse.Namespace(seconds=0.02, cases="hover-6m", no_write=True, seed=0, baseline=str(tmp_path))
+    with pytest.raises(InputError, match="baseline"):
+        bench.run(args)

@@ -3,18 +3,29 @@
 For each case a :class:`~evperiscope.sim.simulator.Simulator` is built and warmed
 up (numba kernels are compiled and cached, the first sky key frames computed),
 then ``--seconds`` of simulated time are stepped (events only: no file is
-written) and, separately, the same span is written to an MCAP in a temporary
-directory (the full ``evperiscope simulate`` path). Speed is simulated seconds
-per second: ``x_rt_cpu`` uses the process CPU time (what one core costs, robust
-to a shared machine), ``x_rt_wall`` the wall clock of this run.
+written), the same span is stepped again with event rendering off
+(``Simulator.set_render_events(False)``: flight and the UAV's sensors only, what a
+closed loop pays after the land command) and, separately, written to an MCAP in a
+temporary directory (the full ``evperiscope simulate`` path). Speed is simulated
+seconds per second: ``x rt (cpu)`` uses the process CPU time (what one core costs,
+robust to a shared machine), ``x rt (wall)`` the wall clock of this run.
+
+``--baseline DIR`` measures another source tree of the project (e.g. an older
+commit unpacked with ``git archive <rev> evperiscope | tar -x -C DIR``) in a
+subprocess, interleaved case by case with this one, and reports the speed-up
+measured in the same run (the old event path is not kept in the package).
 """
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+from ..errors import InputError
 from ..report import Report
 
 HELP = "simulator speed (x real time, one core) at 0.5, 2 and 6 m and at night"
@@ -28,15 +39,17 @@ def add_arguments(p) -> None:
                    help="comma-separated scenarios (default: %(default)s)")
     p.add_argument("--no-write", action="store_true", help="skip the MCAP-writing measurement")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--baseline", metavar="DIR", default=None,
+                   help="another source tree (containing evperiscope/) to measure in the same run for a speed-up ratio")
 
 
-def measure(scenario: str, seconds: float, seed: int = 0, write: bool = True) -> dict:
+def measure(scenario: str, seconds: float, seed: int = 0, write: bool = True, events_off: bool = True) -> dict:
     from ..sim.simulator import Simulator
 
-    sim = Simulator.from_scenario(scenario, seed=seed, duration_s=seconds + 0.2)
+    sim = Simulator.from_scenario(scenario, seed=seed, duration_s=2 * seconds + 0.2)
     for _ in range(8):  # warm up: kernels, sky key frames, caches
         sim.step()
-    n = int(round(seconds * 1e6 / sim.window_us))
+    n = max(1, int(round(seconds * 1e6 / sim.window_us)))
     c0, w0 = time.process_time(), time.perf_counter()
     n_ev = 0
     for _ in range(n):
@@ -46,6 +59,12 @@ def measure(scenario: str, seconds: float, seed: int = 0, write: bool = True) ->
     res = {"scenario": scenario, "sim_s": sim_s, "events": n_ev, "mevps": n_ev / sim_s / 1e6,
            "x_rt_cpu": sim_s / max(cpu, 1e-9), "x_rt_wall": sim_s / max(wall, 1e-9),
            "ms_per_window_cpu": cpu / n * 1e3}
+    if events_off and hasattr(sim, "set_render_events"):
+        sim.set_render_events(False)
+        c0 = time.process_time()
+        for _ in range(n):
+            sim.step()
+        res["off_x_rt_cpu"] = sim_s / max(time.process_time() - c0, 1e-9)
     if write:
         sim2 = Simulator.from_scenario(scenario, seed=seed, duration_s=seconds + 0.2)
         for _ in range(8):
@@ -60,23 +79,58 @@ def measure(scenario: str, seconds: float, seed: int = 0, write: bool = True) ->
     return res
 
 
+_BASELINE = """
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import evperiscope.bench.sim as b
+assert b.__file__.startswith(sys.argv[1]), b.__file__
+print(json.dumps(b.measure(sys.argv[2], float(sys.argv[3]), int(sys.argv[4]), write=False)))
+"""
+
+
+def measure_baseline(root: str, scenario: str, seconds: float, seed: int = 0) -> dict:
+    """:func:`measure` (no writing) of the source tree ``root``, in a subprocess."""
+    r = subprocess.run([sys.executable, "-c", _BASELINE, str(root), scenario, repr(seconds), str(seed)],
+                       capture_output=True, text=True, timeout=3600)
+    if r.returncode != 0:
+        raise InputError(f"baseline run failed in {root}: {(r.stderr.strip().splitlines() or ['?'])[-1]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
 def run(args) -> Report:
     import os
 
+    if args.baseline is not None and not (Path(args.baseline) / "evperiscope" / "sim" / "simulator.py").is_file():
+        raise InputError(f"--baseline {args.baseline}: no evperiscope/sim/simulator.py under it")
     rep = Report("evperiscope bench sim: simulator speed")
-    t = rep.table("speed per scenario (x real time; > 1 is faster than real time)",
-                  ["scenario", "events Mev/s", "ms/window (cpu)", "x rt (cpu)", "x rt (wall)",
-                   "x rt + mcap (cpu)", "mcap MB/s"])
+    cols = ["scenario", "events Mev/s", "ms/window (cpu)", "x rt (cpu)", "x rt (wall)", "x rt events off (cpu)",
+            "x rt + mcap (cpu)", "mcap MB/s"]
+    if args.baseline is not None:
+        cols += ["baseline ms/window (cpu)", "speed-up (same run)"]
+    t = rep.table("speed per scenario (x real time; > 1 is faster than real time)", cols)
     labels = dict(CASES)
     results = []
+    nan = float("nan")
     for name in [c.strip() for c in args.cases.split(",") if c.strip()]:
+        base = measure_baseline(args.baseline, name, args.seconds, args.seed) if args.baseline is not None else None
         r = measure(name, args.seconds, args.seed, write=not args.no_write)
+        row = [f"{name} ({labels[name]})" if name in labels else name, r["mevps"], r["ms_per_window_cpu"],
+               r["x_rt_cpu"], r["x_rt_wall"], r.get("off_x_rt_cpu", nan), r.get("write_x_rt_cpu", nan),
+               r.get("mcap_mb_per_s", nan)]
+        if base is not None:
+            r["baseline"] = base
+            r["speedup_cpu"] = base["ms_per_window_cpu"] / max(r["ms_per_window_cpu"], 1e-9)
+            row += [base["ms_per_window_cpu"], r["speedup_cpu"]]
+            if base["events"] != r["events"]:
+                rep.notes.append(f"{name}: baseline made {base['events']} events, this tree {r['events']} "
+                                 "(outputs differ between the trees)")
         results.append(r)
-        t.add(f"{name} ({labels[name]})" if name in labels else name, r["mevps"], r["ms_per_window_cpu"],
-              r["x_rt_cpu"], r["x_rt_wall"], r.get("write_x_rt_cpu", float("nan")), r.get("mcap_mb_per_s", float("nan")))
+        t.add(*row)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     rep.notes.append(f"{args.seconds:g} s simulated per case after an 8-window warm-up; "
                      f"load average during the run {load:.1f} on {os.cpu_count()} cores (wall figures suffer from it)")
     rep.notes.append("requirement: at least real time on one core at 2 m (x rt cpu >= 1 for hover-2m)")
+    if args.baseline is None:
+        rep.notes.append("no before/after ratio in this run: pass --baseline DIR (an older source tree) to measure one")
     rep.data["cases"] = results
     return rep
