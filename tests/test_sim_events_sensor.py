@@ -176,3 +176,19 @@ def test_rotor_overrides_cover_the_projected_disc():
     assert idx.shape[0] > 0.8 * np.pi * rad_px ** 2 * (1 - 0.14 ** 2)
     # at 9000 rpm, 2 blades, 5 ms: every disc pixel is crossed at least once
     assert np.all(res[1] >= 1)
+
+
+def test_readout_sort_paths_agree_and_first_source_wins():
+    """The radix-sorted and the bitmap readout give the same events (noisy scene with collisions)."""
+    w, h = 120, 90
+    p = SensorParams(shot_noise_hz=300.0, leak_rate_hz=5.0, hot_pixel_fraction=0.01)
+    S = np.random.default_rng(1).normal(0.0, 0.5, w * h).astype(np.float32)
+    outs = []
+    for radix_max in (10 ** 9, 0):
+        sens = EventSensor(w, h, p, seed=4, origin_us=T0)
+        sens.RADIX_MAX_EVENTS = radix_max
+        outs.append(_run_static(sens, S, 12))
+    a, b = outs
+    assert a.shape[0] > 1000 and np.array_equal(a, b)
+    key = (a["t"] - T0) * (w * h) + a["y"].astype(np.int64) * w + a["x"]
+    assert np.all(np.diff(key) > 0)  # sorted by (time, row, column), one event per pixel and frame

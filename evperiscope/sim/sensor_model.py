@@ -99,6 +99,9 @@ class EventSensor:
     kernels are float64 microseconds relative to ``origin_us``.
     """
 
+    RADIX_MAX_EVENTS = 40_000
+    """Up to this many raw events per window the readout sorts them (radix); above, per-frame bitmaps."""
+
     def __init__(self, width: int, height: int, params: SensorParams | None = None, seed: int = 0,
                  origin_us: int = 0):
         self.width, self.height = int(width), int(height)
@@ -124,6 +127,7 @@ class EventSensor:
         self.hot_pol = self.rng.integers(0, 2, n_hot).astype(np.int8)
         self.stamp = np.zeros(n, dtype=np.int64)
         self._occ = self._polbm = self._summ = np.zeros(0, np.uint64)  # readout bitmaps, kept all zero
+        self._keys = self._keys_tmp = np.zeros(0, np.int64)
         self._o_i, self._o_t, self._o_p = np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int8)
         self.window_index = 0
         self.initialized = False
@@ -275,16 +279,27 @@ class EventSensor:
         # at most one event per pixel per readout frame: first source wins (scene before noise);
         # order by (tick, row, col) like a row-scanning readout: one bit per (frame, pixel) and one summary
         # bit per non-zero bitmap word, so the cost is O(events + frames * W * H / 4096), no sort
-        wpr = -(-(-(-(self.width * self.height) // 64)) // 64) * 64  # words per frame, a multiple of 64
-        if self._occ.shape[0] < n_ticks * wpr:
-            self._occ = np.zeros(n_ticks * wpr, np.uint64)
-            self._polbm = np.zeros(n_ticks * wpr, np.uint64)
-            self._summ = np.zeros(n_ticks * wpr // 64, np.uint64)
+        # (a smaller window's events are radix-sorted instead: same result, a smaller memory footprint)
         counts = np.zeros(n_ticks, np.int64)
-        m = _bitmap_insert(o_i, o_t, o_p, n_scene, ni, nt, npol, wpr, self._occ, self._polbm, self._summ, counts)
-        ev = np.empty(m, dtype=EVENT_DTYPE)
-        _bitmap_extract(self._occ, self._polbm, self._summ, wpr, n_ticks, self.width, ticks_rel, self.origin_us,
-                        ev["x"], ev["y"], ev["t"], ev["p"])
+        pb = max(1, (self.width * self.height - 1).bit_length())
+        if n_all <= self.RADIX_MAX_EVENTS and (n_ticks << pb) < (1 << 60):
+            if self._keys.shape[0] < n_all:
+                self._keys = np.empty(max(n_all, 4096), np.int64)
+                self._keys_tmp = np.empty(self._keys.shape[0], np.int64)
+            m = _radix_unique(o_i, o_t, o_p, n_scene, ni, nt, npol, pb, n_ticks, self._keys, self._keys_tmp, counts)
+            ev = np.empty(m, dtype=EVENT_DTYPE)
+            _fill_from_keys(self._keys[:m], pb, self.width, ticks_rel, self.origin_us, ev["x"], ev["y"], ev["t"],
+                            ev["p"])
+        else:
+            wpr = -(-(-(-(self.width * self.height) // 64)) // 64) * 64  # words per frame, a multiple of 64
+            if self._occ.shape[0] < n_ticks * wpr:
+                self._occ = np.zeros(n_ticks * wpr, np.uint64)
+                self._polbm = np.zeros(n_ticks * wpr, np.uint64)
+                self._summ = np.zeros(n_ticks * wpr // 64, np.uint64)
+            m = _bitmap_insert(o_i, o_t, o_p, n_scene, ni, nt, npol, wpr, self._occ, self._polbm, self._summ, counts)
+            ev = np.empty(m, dtype=EVENT_DTYPE)
+            _bitmap_extract(self._occ, self._polbm, self._summ, wpr, n_ticks, self.width, ticks_rel, self.origin_us,
+                            ev["x"], ev["y"], ev["t"], ev["p"])
         # bus-rate cap per readout frame
         cap_frame = self.params.bus_rate_mevps * 1e6 * self.params.readout_period_us * 1e-6
         if counts.max(initial=0) > cap_frame:
@@ -687,3 +702,62 @@ def _bitmap_extract(occ, polbm, summ, wpr, n_ticks, width, ticks_rel, origin_us,
                     i += 1
                     w ^= low
     return i
+
+
+@njit(cache=True)
+def _radix_unique(s_pix, s_tick, s_pol, n_scene, z_pix, z_tick, z_pol, pb, n_ticks, keys, tmp, counts):
+    """Same result as :func:`_bitmap_insert` + :func:`_bitmap_extract`, by sorting: ``keys[:m]`` =
+    ``(((tick << pb) | pixel) << 1) | polarity`` sorted by (tick, pixel), the first source of equal
+    (tick, pixel) kept (a stable LSD radix sort on bits 1.. keeps the sources' order). Returns m."""
+    n = 0
+    for i in range(n_scene):
+        keys[n] = (((np.int64(s_tick[i]) << pb) | s_pix[i]) << 1) | np.int64(s_pol[i])
+        n += 1
+    for i in range(z_pix.shape[0]):
+        keys[n] = (((np.int64(z_tick[i]) << pb) | z_pix[i]) << 1) | np.int64(z_pol[i])
+        n += 1
+    n_bits = pb + 1
+    while (np.int64(1) << (n_bits - pb - 1)) < n_ticks:
+        n_bits += 1
+    n_pass = (n_bits - 1 + 11) // 12
+    digit = (n_bits - 1 + n_pass - 1) // n_pass
+    mask = (np.int64(1) << digit) - 1
+    cnt = np.empty((np.int64(1) << digit) + 1, np.int64)
+    src, dst = keys, tmp
+    shift = 1
+    for _ in range(n_pass):
+        cnt[:] = 0
+        for i in range(n):
+            cnt[((src[i] >> shift) & mask) + 1] += 1
+        for d in range(cnt.shape[0] - 1):
+            cnt[d + 1] += cnt[d]
+        for i in range(n):
+            d = (src[i] >> shift) & mask
+            dst[cnt[d]] = src[i]
+            cnt[d] += 1
+        src, dst = dst, src
+        shift += digit
+    m = 0
+    last = np.int64(-1)
+    for i in range(n):
+        kk = src[i] >> 1
+        if kk != last:
+            keys[m] = src[i]
+            counts[kk >> pb] += 1
+            m += 1
+            last = kk
+    return m
+
+
+@njit(cache=True)
+def _fill_from_keys(keys, pb, width, ticks_rel, origin_us, ex, ey, et, ep):
+    pmask = (np.int64(1) << pb) - 1
+    for i in range(keys.shape[0]):
+        k = keys[i]
+        pt = k >> 1
+        p = pt & pmask
+        y = p // width
+        ex[i] = p - y * width
+        ey[i] = y
+        et[i] = np.int64(ticks_rel[pt >> pb]) + origin_us
+        ep[i] = k & 1
