@@ -41,6 +41,8 @@ def add_arguments(p) -> None:
     p.add_argument("--image-every", type=int, default=10, metavar="N", help="image decimation of the replay (10)")
     p.add_argument("--synthetic", action="store_true", help="skip the simulator: synthetic events in memory")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=1, metavar="R",
+                   help="interleaved runs of each setting, the fastest kept (default 1)")
     p.add_argument("--map-frames", type=int, default=20, metavar="N",
                    help="depth frames of the map-logging figure (0 skips it; default 20)")
 
@@ -78,13 +80,16 @@ def _source_factory(args, tmp: Path, notes: list[str]):
 
 
 def _timed_run(make_source, cam, gt, observers, t_end_us=None) -> tuple[float, dict]:
+    """(wall s, summary) of one Runner pass; the summary gains ``cpu_s`` (every thread of the process) and
+    ``loop_cpu_s`` (the run loop's own thread)."""
     from ..config import Config
     from ..pipeline import Pipeline
     from ..runtime import Runner
 
     runner = Runner(make_source(), Pipeline(Config(), cam), observers, ground_truth=gt, t_end_us=t_end_us)
-    t0 = time.perf_counter()
+    t0, c0, l0 = time.perf_counter(), time.process_time(), time.thread_time()
     summ = runner.run()
+    summ["cpu_s"], summ["loop_cpu_s"] = time.process_time() - c0, time.thread_time() - l0
     return time.perf_counter() - t0, summ
 
 
@@ -212,14 +217,18 @@ def run(args):
         duration_s = info.duration_s
         _timed_run(make_source, cam, gt, [], t_end_us=(t_start + 100_000) if t_start is not None else None)
 
-        base_s, summ = _timed_run(make_source, cam, gt, [])
-        n = max(summ["windows"], 1)
         full_rrd = tmp / "full.rrd"
-        full_obs = RerunObserver(full_rrd, image_every=1)
-        full_s, _ = _timed_run(make_source, cam, gt, [full_obs])
         dec_rrd = tmp / "decimated.rrd"
-        dec_obs = RerunObserver(dec_rrd, image_every=args.image_every)
-        dec_s, _ = _timed_run(make_source, cam, gt, [dec_obs])
+        runs: dict[str, list] = {"base": [], "full": [], "dec": []}
+        for _ in range(max(1, int(args.repeats))):  # interleaved, best of --repeats
+            runs["base"].append(_timed_run(make_source, cam, gt, []))
+            full_obs = RerunObserver(full_rrd, image_every=1)
+            runs["full"].append(_timed_run(make_source, cam, gt, [full_obs]))
+            dec_obs = RerunObserver(dec_rrd, image_every=args.image_every)
+            runs["dec"].append(_timed_run(make_source, cam, gt, [dec_obs]))
+        best = {k: min(v, key=lambda r: r[0]) for k, v in runs.items()}
+        (base_s, summ), (full_s, full_summ), (dec_s, dec_summ) = best["base"], best["full"], best["dec"]
+        n = max(summ["windows"], 1)
         rec_s = duration_s if duration_s > 0 else n * 0.005
 
         ratio = full_s / base_s if base_s > 0 else float("nan")
@@ -232,6 +241,23 @@ def run(args):
               full_rrd.stat().st_size / 1e6, "<= 3x pipeline", bool(ratio <= 3.0))
         t.add(f"+ Rerun, --image-every {args.image_every}", dec_s, 1e3 * dec_s / n, dec_s / base_s, rt_factor,
               dec_rrd.stat().st_size / 1e6, ">= 2x real time", bool(rt_factor >= 2.0))
+        import os
+
+        n_cpu = os.cpu_count() or 1
+        tc = rep.table(f"CPU time of the same runs ({n_cpu} cores): what an idle machine could reach",
+                       ["run", "CPU ms / window (all threads)", "run loop thread", "idle estimate x real time"])
+        idle = {}
+        for key, label_, sm in (("base", "pipeline alone", summ), ("full", "+ everything at full rate", full_summ),
+                                ("dec", f"+ --image-every {args.image_every}", dec_summ)):
+            bound = max(sm["loop_cpu_s"], sm["cpu_s"] / n_cpu)  # the run loop's thread, or every core busy
+            idle[key] = rec_s / bound if bound > 0 else float("nan")
+            tc.add(label_, 1e3 * sm["cpu_s"] / n, 1e3 * sm["loop_cpu_s"] / n, idle[key])
+        notes.append("idle estimate: recording length / max(run-loop thread CPU, all-thread CPU / cores), an upper "
+                     "bound on an idle machine (it ignores the GIL and memory bandwidth); full rate vs pipeline by "
+                     f"the same estimate: {idle['base'] / idle['full']:.2f}x")
+        rep.data.update({"cpu_ms_per_window": {k: 1e3 * v[1]["cpu_s"] / n for k, v in best.items()},
+                         "loop_cpu_ms_per_window": {k: 1e3 * v[1]["loop_cpu_s"] / n for k, v in best.items()},
+                         "idle_estimate_x_realtime": idle})
         t2 = rep.table("Rerun SDK cost (this machine), per row", ["what", "us / row", "speed-up"])
         m = measure_series_logging(2000)
         t2.add("scalar series: rr.log per row (set_time + log)", m["log_us"], 1.0)
