@@ -27,7 +27,7 @@ from .config import Config
 from .errors import CalibrationError, ConfigError
 from .estimation.ekf import PoseEKF, state_from_T
 from .estimation.ordering import associate, layout_residuals, order_by_angle, order_by_geometry, permutations
-from .estimation.pnp import first_pose, position_from_spacing
+from .estimation.pnp import first_pose, position_from_spacing, rims_match_pose
 from .events import Window
 from .geometry import transform_points
 from .perception.cluster import decay_view, kmeans, rim_circles
@@ -301,18 +301,25 @@ class Pipeline:
             if pred is not None:
                 idx, _chi = associate(raw, pred, S_pred, ec.gate_chi2)
                 ema = self._count_ema
+                # (Python lists: a handful of elements, numpy scalar indexing would cost more than the work)
+                idx_l = idx.tolist()
+                cnt_l = counts.tolist()
+                ema_l = ema.tolist() if ema is not None else None
+                n_used = 0
                 for i in range(k):
-                    if idx[i] >= 0:
-                        ordered[i] = raw[idx[i]]
-                        c = float(counts[idx[i]])
-                        if ema is not None and c < PARTIAL_FRACTION * ema[i]:
+                    j = idx_l[i]
+                    if j >= 0:
+                        ordered[i] = raw[j]
+                        c = float(cnt_l[j])
+                        if ema_l is not None and c < PARTIAL_FRACTION * ema_l[i]:
                             # far fewer pixels than this propeller usually has: partly hidden, its
                             # centroid is pulled toward the visible part; do not use it
                             continue
                         use[i] = True
-                        if ema is not None:
-                            ema[i] += COUNT_EMA_RATE * (c - ema[i])
-                if use.sum() < k:
+                        n_used += 1
+                        if ema_l is not None:
+                            ema[i] = ema_l[i] + COUNT_EMA_RATE * (c - ema_l[i])
+                if n_used < k:
                     notes.append("propeller(s) %s not used" % ",".join(str(i) for i in range(k) if not use[i]))
             elif valid and self.mode == "full":
                 allres = layout_residuals(raw, self.layout)
@@ -350,6 +357,7 @@ class Pipeline:
             if self.tracker.stable and valid and (self.mode != "full" or self._perm_windows >= ORDER_WINDOWS):
                 if self.mode == "full":
                     pts0 = ordered
+                    rc = None
                     if pc.rim_fit and np.all(np.isfinite(ordered)):
                         # close by, the body hides much of each disc: the rim centres are far nearer the hubs
                         d = np.linalg.norm(ordered[:, None] - ordered[None], axis=2)
@@ -361,6 +369,11 @@ class Pipeline:
                     T0, why = first_pose(pts0, self.B, self.K, ec.max_tilt_deg, ec.min_altitude_m,
                                          ec.max_altitude_m)
                     notes.append(why)
+                    if T0 is not None and rc is not None:
+                        rims_ok, why_r = rims_match_pose(T0, rc.radii, self.B, self.K, cfg.geometry.prop_radius_m)
+                        if not rims_ok:
+                            notes.append(why_r)
+                            T0 = None
                     if T0 is not None and perm_first is not None:
                         # the blobs must be as large as propellers at that range (a person, a tree or a
                         # flickering lamp makes four blobs too, rarely of the right size)
@@ -420,7 +433,8 @@ class Pipeline:
             if age_s > 0:
                 # coasting: let the velocities fade instead of extrapolating them for max_predict_s
                 x[6:] *= math.exp(-window.duration_us * 1e-6 / COAST_VELOCITY_DECAY_S)
-            sane = bool(np.all(np.isfinite(x)) and 0.02 < x[2] < 100.0 and abs(x[3]) < 1.3 and abs(x[4]) < 1.3)
+            x2, x3, x4 = x[2:5].tolist()
+            sane = bool(np.isfinite(x).all() and 0.02 < x2 < 100.0 and abs(x3) < 1.3 and abs(x4) < 1.3)
             if not sane or age_s > ec.max_predict_s or self._bad_updates > 2 * pc.stable_windows:
                 why = "EKF state implausible" if not sane else (
                     "no measurement for %.2f s" % age_s if age_s > ec.max_predict_s else "measurements keep failing the gate")
