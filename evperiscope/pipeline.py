@@ -370,7 +370,8 @@ class Pipeline:
                                          ec.max_altitude_m)
                     notes.append(why)
                     if T0 is not None and rc is not None:
-                        rims_ok, why_r = rims_match_pose(T0, rc.radii, self.B, self.K, cfg.geometry.prop_radius_m)
+                        rims_ok, why_r = rims_match_pose(T0, rc.radii, self.B, self.K, cfg.geometry.prop_radius_m,
+                                                         image_size=(self.camera.width, self.camera.height))
                         if not rims_ok:
                             notes.append(why_r)
                             T0 = None

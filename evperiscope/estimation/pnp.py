@@ -51,6 +51,10 @@ def plausible(T: np.ndarray, max_tilt_deg: float, min_alt_m: float, max_alt_m: f
     return bool(abs(roll) <= lim and abs(pitch) <= lim and min_alt_m <= z <= max_alt_m and z > 0)
 
 
+MAX_REPROJ_PX = 2.0
+MAX_REPROJ_FRAC = 0.04
+"""A first pose must reproject its points within max(MAX_REPROJ_PX, MAX_REPROJ_FRAC x their median spacing)
+rms: four blobs that are not the frame (a disc half outside the image, a split disc) fit it far worse."""
 SWAP_4 = np.array([2, 3, 0, 1])
 """Front and rear exchanged (FL<->RR, FR<->RL): the ordering a 180 degree yaw error makes."""
 SWAP_MARGIN_PX = 0.5
@@ -67,6 +71,21 @@ def first_pose(img_pts: np.ndarray, obj_pts: np.ndarray, K: np.ndarray, max_tilt
     plausible pose reprojects clearly better (:data:`SWAP_MARGIN_PX`), that pose is returned (it is the
     given ordering's pose turned by 180 degrees of yaw, so the hand-over never starts reversed).
     """
+    T, why = _first_pose_checked(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie_px, check_swap)
+    if T is None:
+        return T, why
+    img = np.asarray(img_pts, dtype=np.float64)
+    if np.all(np.isfinite(img)) and img.shape[0] >= 3:
+        err = reprojection_rms(T, img, obj_pts, K) if "exchanged" not in why else \
+            reprojection_rms(T, img[SWAP_4], obj_pts, K)
+        d = np.linalg.norm(img[:, None] - img[None], axis=2)[np.triu_indices(img.shape[0], 1)]
+        lim = max(MAX_REPROJ_PX, MAX_REPROJ_FRAC * float(np.median(d)))
+        if err > lim:
+            return None, f"PnP pose rejected (reprojection {err:.1f} px > {lim:.1f} px: the blobs are not the frame)"
+    return T, why
+
+
+def _first_pose_checked(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie_px, check_swap):
     T, why, err = _first_pose(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie_px)
     img = np.asarray(img_pts, dtype=np.float64)
     if not check_swap or img.shape[0] != 4 or not np.all(np.isfinite(img)):
@@ -122,6 +141,45 @@ def _first_pose_one(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie
     return (T1 if tilt(T1) <= tilt(T2) else T2), "PnP (IPPE, tie settled by the more level solution)"
 
 
+RIM_RATIO_RANGE = (0.7, 1.5)
+"""First pose: the median rim radius over the propellers' radius projected with that pose must lie here
+(measured 0.96-1.23 on the simulated hovers from 0.5 to 6 m, default and unseen setups)."""
+
+
+IN_VIEW_MARGIN = 0.5
+"""First pose: every hub must project at least this many disc radii inside the image."""
+
+
+def rims_match_pose(T: np.ndarray, rim_radii_px: np.ndarray, obj_pts: np.ndarray, K: np.ndarray,
+                    prop_radius_m: float, ratio_range: tuple[float, float] = RIM_RATIO_RANGE,
+                    image_size: tuple[int, int] | None = None) -> tuple[bool, str]:
+    """Do the fitted rim radii fit the propeller discs of pose ``T``? ``(ok, one-line reason)``.
+
+    Four blobs that are not four propellers (one disc split by k-means at the image's edge, a person,
+    a lamp) give a pose whose discs would be far smaller or larger than the rims seen. Needs at least
+    three fitted rims (else no verdict on the size). With ``image_size`` = (width, height), every
+    hub of the pose must also lie :data:`IN_VIEW_MARGIN` disc radii inside the image: the centre of a
+    disc mostly outside the image is not measured, and a first pose from it can be 180 deg off.
+    """
+    r = np.asarray(rim_radii_px, dtype=np.float64)
+    P = np.asarray(obj_pts, dtype=np.float64) @ T[:3, :3].T + T[:3, 3]
+    if image_size is not None and prop_radius_m > 0 and np.all(P[:, 2] > 1e-3):
+        w, h = image_size
+        u = K[0, 0] * P[:, 0] / P[:, 2] + K[0, 2]
+        v = K[1, 1] * P[:, 1] / P[:, 2] + K[1, 2]
+        m = IN_VIEW_MARGIN * K[0, 0] * prop_radius_m / P[:, 2]
+        if np.any((u < m) | (v < m) | (u > w - 1 - m) | (v > h - 1 - m)):
+            return False, "a propeller of that pose is (mostly) outside the image: first pose postponed"
+    ok = np.isfinite(r) & (P[:, 2] > 1e-3)
+    if ok.sum() < 3 or not prop_radius_m > 0:
+        return True, "rims not checked"
+    expected = 0.5 * (K[0, 0] + K[1, 1]) * prop_radius_m / P[ok, 2]
+    ratio = float(np.median(r[ok] / expected))
+    if ratio_range[0] <= ratio <= ratio_range[1]:
+        return True, f"rims {ratio:.2f}x the discs of that pose"
+    return False, f"rims are {ratio:.1f}x the propeller discs at {float(np.median(P[:, 2])):.2f} m: not a quadrotor"
+
+
 def iterative_pose(img_pts: np.ndarray, obj_pts: np.ndarray, K: np.ndarray) -> np.ndarray | None:
     """cv2.SOLVEPNP_ITERATIVE (the straightforward baseline)."""
     ok, rvec, tvec = cv2.solvePnP(np.asarray(obj_pts, dtype=np.float64), np.asarray(img_pts, dtype=np.float64),
@@ -146,4 +204,4 @@ def position_from_spacing(img_pts: np.ndarray, rotor_body: np.ndarray, K: np.nda
     return np.array([(c[0] - K[0, 2]) * z / K[0, 0], (c[1] - K[1, 2]) * z / K[1, 1], z])
 
 
-__all__ = ["ippe_candidates", "plausible", "first_pose", "reprojection_rms", "SWAP_4", "iterative_pose", "position_from_spacing"]
+__all__ = ["ippe_candidates", "plausible", "first_pose", "reprojection_rms", "rims_match_pose", "SWAP_4", "iterative_pose", "position_from_spacing"]

@@ -11,6 +11,15 @@ valid pose after the first acquisition.
 ``--unseen`` runs the same protocol on recordings this project never tuned
 on: another lens (a 5-coefficient pinhole), another frame and propeller size,
 other yaw, wind, wander and seeds.
+
+``--robustness`` runs the robustness checks of the issue instead (each on the
+default and the unseen setup): ``intruder`` (the longest stretch of windows whose
+valid pose is more than 0.3 m or 30 deg off the tracked UAV: locked onto the
+other one or lost in between; target <= 1 s), ``blackout`` (from the end of the
+1 s total occlusion to the first valid pose within 0.1 m and 10 deg; target
+<= 0.5 s), ``acquisition`` (``--acq-seeds`` runs of the ``takeoff-land`` flight
+into view: yaw error of the first valid pose and the windows whose yaw is more
+than 90 deg off; target 0), and NaN in any output (target none).
 """
 
 from __future__ import annotations
@@ -43,6 +52,11 @@ def add_arguments(parser) -> None:
     parser.add_argument("--config", help="pipeline config (TOML or ROS 2 YAML); default: the defaults")
     parser.add_argument("--unseen", action="store_true",
                         help="other lens (pinhole, 5 coefficients), other frame and propellers, other yaw/wind/seeds")
+    parser.add_argument("--robustness", action="store_true",
+                        help="instead of Table 1: intruder lock, reacquisition after a 1 s blackout, 180 deg "
+                             "acquisition errors, NaN (default and unseen setups)")
+    parser.add_argument("--acq-seeds", type=int, default=3,
+                        help="--robustness: takeoff-land acquisitions per setup (default 3)")
 
 
 def unseen_setup():
@@ -113,11 +127,122 @@ def _pm(r: float, s: float, digits: int) -> str:
     return f"{r:.{digits}f} +- {s:.{digits}f}"
 
 
+LOCK_POS_M, LOCK_YAW_DEG = 0.3, 30.0
+"""A valid pose this far off the tracked UAV counts as locked elsewhere (intruder check)."""
+REACQ_POS_M, REACQ_YAW_DEG = 0.1, 10.0
+"""After the blackout, the track is back with a valid pose this close."""
+
+
+def _pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
+    """(position error m, absolute yaw error deg)."""
+    from ..geometry import pose_from_T, wrap_angle
+
+    d = pose_from_T(T_est) - pose_from_T(T_true)
+    return float(np.linalg.norm(d[:3])), float(abs(np.degrees(wrap_angle(d[5]))))
+
+
+def run_robustness_case(case: str, cfg, camera=None, geometry=None, overrides: dict | None = None, seed: int = 0,
+                        duration_s: float | None = None) -> dict:
+    """One robustness run (``intruder``, ``blackout`` or ``acquisition``) in memory; returns its measures."""
+    from ..events import Window
+    from ..pipeline import Pipeline
+    from ..sim.simulator import Simulator
+
+    scen = {"intruder": "intruder", "blackout": "blackout", "acquisition": "takeoff-land"}[case]
+    dur = duration_s if duration_s is not None else {"intruder": 8.0, "blackout": 6.0, "acquisition": 12.0}[case]
+    # takeoff-land's flight plan is laid out over its own 40 s: run that, stop after ``dur``
+    sim = Simulator.from_scenario(scen, seed=seed, duration_s=None if case == "acquisition" else dur,
+                                  camera=camera, geometry=geometry, **(overrides or {}))
+    stop_us = sim.t_start_us + int(round(dur * 1e6))
+    if geometry is not None:
+        cfg = cfg.replace(geometry={k: getattr(geometry, k) for k in (
+            "front_half_span_m", "rear_half_span_m", "longitudinal_offset_m", "prop_radius_m", "n_rotors")})
+    pl = Pipeline(cfg, sim.camera)
+    win = sim.window_us
+    nan_seen = False
+    run_off = longest_off = 0
+    first = None  # (t_s, yaw error) of the first valid pose
+    flipped = valid = 0
+    t_back = None
+    end_us = sim.t_start_us + int(round((sim.scenario.occlusion_start_s + sim.scenario.occlusion_duration_s) * 1e6))
+    k = 0
+    while True:
+        out = sim.step()
+        r = pl.step(Window(k, out.t0_us, out.t1_us, out.events))
+        k += 1
+        for a in (r.T_cam_body, r.state, r.cov, r.reprojected):
+            if a is not None and not np.all(np.isfinite(a)):
+                nan_seen = True
+        off = False
+        if r.pose_valid and r.T_cam_body is not None and np.all(np.isfinite(r.T_cam_body)):
+            valid += 1
+            e_p, e_y = _pose_error(r.T_cam_body, out.T_cam_body)
+            off = e_p > LOCK_POS_M or e_y > LOCK_YAW_DEG
+            flipped += int(e_y > 90.0)
+            if first is None:
+                first = ((out.t1_us - sim.t_start_us) * 1e-6, e_y)
+            if case == "blackout" and t_back is None and out.t1_us >= end_us and e_p <= REACQ_POS_M \
+                    and e_y <= REACQ_YAW_DEG and r.track_state == "tracking":
+                t_back = (out.t1_us - end_us) * 1e-6
+        run_off = run_off + 1 if off else 0
+        longest_off = max(longest_off, run_off)
+        if out.done or out.t1_us >= stop_us:
+            break
+    return {"case": case, "windows": k, "valid": valid, "nan": nan_seen, "longest_off_s": longest_off * win * 1e-6,
+            "first_pose_s": None if first is None else first[0],
+            "first_yaw_err_deg": None if first is None else first[1], "flipped_windows": flipped,
+            "reacquired_s": t_back}
+
+
+def run_robustness(args, cfg):
+    from ..report import Report
+
+    rep = Report("evperiscope eval pose --robustness: intruder, blackout, acquisition, NaN")
+    tab = rep.table("robustness (simulated; default and unseen setups)",
+                    ["setup", "check", "seed", "measure", "value", "target", "meets"])
+    data = []
+    all_ok = True
+    setups = [("default", None, None, None, 0)]
+    cam, geo, ov = unseen_setup()
+    ov = {k: v for k, v in ov.items() if k != "wind_mps"}  # the scenarios' own wind
+    setups.append(("unseen", cam, geo, ov, 100))
+    for name, cam, geo, ov, s0 in setups:
+        rows = []
+        r = run_robustness_case("intruder", cfg, cam, geo, ov, s0)
+        rows.append((r, "intruder", s0, "longest stretch off the UAV (s)", r["longest_off_s"], "<= 1",
+                     r["longest_off_s"] <= 1.0))
+        r = run_robustness_case("blackout", cfg, cam, geo, ov, s0)
+        ok = r["reacquired_s"] is not None and r["reacquired_s"] <= 0.5
+        rows.append((r, "blackout", s0, "reacquired after the 1 s occlusion (s)",
+                     math.nan if r["reacquired_s"] is None else r["reacquired_s"], "<= 0.5", ok))
+        for j in range(max(0, int(args.acq_seeds))):
+            r = run_robustness_case("acquisition", cfg, cam, geo, ov, s0 + j)
+            fy = math.nan if r["first_yaw_err_deg"] is None else r["first_yaw_err_deg"]
+            rows.append((r, "acquisition", s0 + j, "first pose yaw error (deg) / windows > 90 deg off",
+                         f"{fy:.1f} / {r['flipped_windows']}", "< 90 / 0",
+                         r["first_yaw_err_deg"] is not None and fy < 90 and r["flipped_windows"] == 0))
+        for r, check, seed, what, val, target, ok in rows:
+            tab.add(name, check, seed, what, val, target, "yes" if ok else "NO")
+            all_ok &= bool(ok)
+            data.append({"setup": name, **r, "meets": bool(ok)})
+        nan_any = any(r["nan"] for r, *_ in rows)
+        tab.add(name, "nan", "-", "any NaN in pose, state, covariance, reprojection", "yes" if nan_any else "no",
+                "no", "NO" if nan_any else "yes")
+        all_ok &= not nan_any
+    rep.data = {"runs": data, "all_targets_met": all_ok}
+    rep.notes.append(f"off the UAV = a valid pose more than {LOCK_POS_M:g} m or {LOCK_YAW_DEG:g} deg from the "
+                     f"tracked UAV's ground truth; reacquired = tracking again within {REACQ_POS_M:g} m and "
+                     f"{REACQ_YAW_DEG:g} deg; unseen = the --unseen lens, frame and yaw with the scenarios' own wind")
+    return rep
+
+
 def run(args):
     from ..config import load_config
     from ..report import Report
 
     cfg = load_config(getattr(args, "config", None))
+    if getattr(args, "robustness", False):
+        return run_robustness(args, cfg)
     highest = max(args.altitudes)
     if cfg.estimation.max_altitude_m < highest * 1.3:
         cfg = cfg.replace(estimation={"max_altitude_m": highest * 1.3 + 0.5})
