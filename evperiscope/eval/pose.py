@@ -298,4 +298,5 @@ def run(args):
         rep.notes.append(f"estimation.max_altitude_m raised to {cfg.estimation.max_altitude_m:g} m for the "
                          "highest altitude (the field default rejects first poses above 5 m)")
     rep.notes.append("the paper compares against the UAV's VIO, we against exact simulator ground truth")
+    rep.notes.append("robustness (intruder, blackout, acquisition, NaN): evperiscope eval pose --robustness")
     return rep
