@@ -408,3 +408,14 @@ def test_sparse_decay_path_matches_the_dense_image():
     assert np.abs(fast.astype(int) - slow.astype(int)).max() <= 1
     assert np.abs(outs[False][0].astype(int) - fast.astype(int)).max() <= 1  # dense fallback, same pixels
     assert np.count_nonzero(fast) > 100
+
+
+def test_trajectories_are_batched_rows_with_a_static_style(synthetic_rrd):
+    _, frames, cam, ents = synthetic_rrd
+    est = ents[P.TRAJECTORY]
+    assert est["static"]["LineStrips3D:colors"] == [rgba(P.ESTIMATE)]
+    assert [r["window"] for r in est["rows"]] == [10, 20, 30]  # every 10 windows
+    strip = np.array(est["rows"][1]["LineStrips3D:strips"][0])
+    pos = [f.result.T_cam_body[:3, 3] for f in frames[:21] if f.result.T_cam_body is not None]
+    np.testing.assert_allclose(strip, np.array(pos), atol=1e-5)  # the trail up to that window
+    assert ents[P.TRAJECTORY_TRUTH]["static"]["LineStrips3D:colors"] == [rgba(P.TRUTH)]

@@ -538,6 +538,8 @@ class RerunObserver(Observer):
                     static=True)
         rec.log(P.COVARIANCE, rr.Ellipsoids3D.from_fields(colors=[(255, 170, 30)], line_radii=0.002,
                                                           fill_mode="MajorWireframe"), static=True)
+        rec.log(P.TRAJECTORY, rr.LineStrips3D.from_fields(colors=[P.ESTIMATE], radii=0.003), static=True)
+        rec.log(P.TRAJECTORY_TRUTH, rr.LineStrips3D.from_fields(colors=[P.TRUTH], radii=0.002), static=True)
         # overlay styles once; the per-window rows carry positions (and labels) only
         rec.log(P.CENTROIDS, rr.Points2D.from_fields(colors=[P.BLUE], radii=5.0, draw_order=20), static=True)
         rec.log(P.REPROJECTED, rr.Points2D.from_fields(colors=[P.GREEN], radii=3.0, draw_order=30), static=True)
@@ -705,12 +707,11 @@ class RerunObserver(Observer):
                 self._img_queue.put((t_us, wi, r, src, mask))  # waits while the worker is 4 windows behind
             else:
                 self._log_images(r, src, mask)
-        if self._n % max(self.image_every, 10) == 1:
+        if self._n % max(self.image_every, 10) == 1:  # the trails: buffered rows, one strip each, style static
             if len(self._traj) > 1:
-                rec.log(P.TRAJECTORY, rr.LineStrips3D([np.asarray(self._traj)], colors=[P.ESTIMATE], radii=0.003))
+                self._col(P.TRAJECTORY).add(t_us, wi, strip=np.asarray(self._traj, dtype=np.float32))
             if len(self._traj_truth) > 1:
-                rec.log(P.TRAJECTORY_TRUTH, rr.LineStrips3D([np.asarray(self._traj_truth)], colors=[P.TRUTH],
-                                                            radii=0.002))
+                self._col(P.TRAJECTORY_TRUTH).add(t_us, wi, strip=np.asarray(self._traj_truth, dtype=np.float32))
 
     def _image_worker(self) -> None:
         q = self._img_queue
@@ -813,6 +814,8 @@ class RerunObserver(Observer):
         rows = c.rows
         if "s" in rows:
             cols = rr.Scalars.columns(scalars=np.asarray(rows["s"], dtype=np.float64))
+        elif "strip" in rows:
+            cols = rr.LineStrips3D.columns(strips=rows["strip"]).partition([1] * len(rows["strip"]))
         elif "cov" in rows:
             half, q = covariance_ellipsoids(np.asarray(rows["cov"]))
             cols = rr.Ellipsoids3D.columns(centers=np.asarray(rows["c"]), half_sizes=half, quaternions=q)
