@@ -339,16 +339,43 @@ def composite(S: np.ndarray, width: int, patch, intensity: float, dark: float) -
     if patch is None:
         return None
     u0, v0, cov = patch
-    h, w = cov.shape
-    rows = (np.arange(v0, v0 + h)[:, None] * width + np.arange(u0, u0 + w)[None, :])
-    sel = cov > 0
-    if not sel.any():
+    idx = np.empty(cov.size, np.int64)
+    f = np.empty(cov.size)
+    n = _patch_gather(np.ascontiguousarray(cov, dtype=np.float32), u0, v0, width, idx, f)
+    if n == 0:
         return None
-    idx = rows[sel]
-    f = cov[sel].astype(np.float64)
-    I_bg = np.maximum(np.exp(S[idx]) - dark, 0.0)
-    S[idx] = np.log((1 - f) * I_bg + f * intensity + dark)
+    idx, f = idx[:n], f[:n]
+    x = np.empty(n)
+    _blend_arg(np.exp(S[idx]), f, float(intensity), float(dark), x)  # numpy's exp/log: bit-identical outputs
+    S[idx] = np.log(x)
     return idx[f > 0.5]
+
+
+@njit(cache=True)
+def _patch_gather(cov, u0, v0, width, idx, f):
+    """Flat pixel index and float64 coverage of the patch's covered (> 0) pixels, row-major."""
+    n = 0
+    for i in range(cov.shape[0]):
+        for j in range(cov.shape[1]):
+            c = cov[i, j]
+            if c > 0:
+                idx[n] = (v0 + i) * width + (u0 + j)
+                f[n] = np.float64(c)
+                n += 1
+    return n
+
+
+@njit(cache=True)
+def _blend_arg(e_bg, f, intensity, dark, out):
+    """Linear intensity of a pixel covered by the fraction f: float32 background ``e_bg - dark`` (>= 0)
+    blended with ``intensity``, plus the dark floor (the arithmetic, types and order of the numpy original)."""
+    d32 = np.float32(dark)
+    z = np.float32(0.0)
+    for q in range(f.shape[0]):
+        ib = e_bg[q] - d32
+        if ib < z:
+            ib = z
+        out[q] = (1 - f[q]) * np.float64(ib) + f[q] * intensity + dark
 
 
 @dataclass
