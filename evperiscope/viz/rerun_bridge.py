@@ -34,10 +34,13 @@ pipeline) and are logged on the same ``t`` / ``window`` timelines. The keys:
     ``xy``): ``world/nav/astar`` (yellow) and ``world/nav/plan`` (green).
 ``goal``: (2|3,) the navigation goal, ``world/nav/goal`` (logged when it changes).
 
-Costs: every ``rr.log`` call costs tens of microseconds in Python, so the
-per-window numeric data (series, transforms, ellipsoid) are buffered and sent
-with ``rr.send_columns`` every ``flush_every`` windows; images and their 2D
-overlays are decimated by ``image_every``. ``evperiscope bench viz`` measures it.
+Costs: every ``rr.log`` call costs tens to hundreds of microseconds in Python, so
+everything logged per window is buffered and sent with ``rr.send_columns``: the
+series, transforms, ellipsoid and trails every ``flush_every`` windows on the
+run loop's thread; the images (decimated by ``image_every``) and their 2D
+overlays by the image worker, every ``flush_every`` images (within 0.1 s when
+streaming, at once when idle). Styles (colours, radii, draw order) are logged
+once, static. ``evperiscope bench viz`` measures it.
 
 :func:`default_blueprint` is the layout every recording is saved with.
 """
