@@ -103,6 +103,10 @@ class ControlConfig:
     landing_timeout_s: float = _f(30.0, "s", "give up landing (hover and return to tracking) after this", 1.0, 600.0)
     pose_loss_grace_s: float = _f(0.5, "s", "pose loss tolerated before the failsafe hover", 0.0, 10.0)
     rate_hz: float = _f(200.0, "Hz", "control rate (one command per window)", 1.0, 2000.0)
+    dob_gain: float = _f(0.0, "-", "planar disturbance-observer compensation (0 = off, the field PID; 1 = cancel "
+                         "the estimated disturbance acceleration)", 0.0, 2.0)
+    vel_loop_tau_s: float = _f(0.55, "s", "time constant of the vehicle's velocity loop (PX4), model of the "
+                               "disturbance observer", 0.05, 5.0)
 
 
 @dataclass(frozen=True)

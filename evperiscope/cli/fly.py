@@ -29,9 +29,10 @@ def register(sub) -> None:
     p.add_argument("--log-mcap", default=None, metavar="FILE",
                    help="write every command as TwistStamped on /cmd/velocity into FILE.mcap")
     p.add_argument("--config", default=None, metavar="FILE", help="TOML config or original ROS 2 YAML")
-    p.add_argument("--gains", default=None, choices=["field", "wind"],
-                   help="apply a named gain preset over the config: field (the original system's) or wind "
-                        "(stiffer planar/vertical gains for gusty wind)")
+    p.add_argument("--gains", default=None, choices=["field", "wind", "gust"],
+                   help="apply a named gain preset over the config: field (the original system's), wind "
+                        "(stiffer planar/vertical gains for gusty wind) or gust (wind + disturbance observer, "
+                        "stiffer yaw, 0.8 m/s planar limit)")
     p.add_argument("--rrd", default=None, metavar="FILE", help="record the run into a Rerun .rrd file")
     p.add_argument("--serve", action="store_true", help="serve a live Rerun viewer (127.0.0.1)")
     p.add_argument("--tune", action="store_true", help="open the viser tuning panel (127.0.0.1)")

@@ -331,6 +331,7 @@ def _summary(st: _Stats, mission: Mission, windows: int, sim_s: float, wall_s: f
         "rmse_xyz_m": np.sqrt(np.mean(exyz ** 2, axis=0)).tolist() if exyz.size else [float("nan")] * 3,
         "mean_xyz_m": np.mean(exyz, axis=0).tolist() if exyz.size else [float("nan")] * 3,
         "rmse_yaw_deg": float(np.degrees(np.sqrt(np.mean(ey ** 2)))) if ey.size else float("nan"),
+        "mean_yaw_deg": float(np.degrees(np.mean(ey))) if ey.size else float("nan"),
         "max_pos_m": float(ep.max()) if ep.size else float("nan"),
     }
     land: dict[str, Any] = {"requested": st.t_landing_us is not None, "land_commanded": st.t_land_cmd_us is not None,

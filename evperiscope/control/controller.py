@@ -34,6 +34,18 @@ into the body frame and before the limits (so the sum is limited, never the
 parts). Without it the PIDs only react to the error the robot's motion
 creates, i.e. they lag a moving robot.
 
+Disturbance observer (``ControlConfig.dob_gain > 0``, the ``gust`` preset):
+the PX4 velocity loop answers a velocity set point like a first-order lag
+(``vel_loop_tau_s``) and a gust as an unknown acceleration ``b``. A small
+Kalman filter per planar axis (:class:`DisturbanceObserver`, camera axes,
+state ``[p, v, b]``, model ``p' = v - f``, ``v' = (u - v) / tau + b`` with the
+command ``u`` actually sent and the feed-forward ``f``) estimates both from the
+measured positions. Its velocity (which knows the commands, so it lags far
+less than a differentiated or constant-velocity estimate) feeds the planar
+PIDs' derivative, and ``- dob_gain * tau * b`` is added to the command before
+the limits: in the first-order loop that cancels the gust's acceleration
+instead of waiting for the position error it causes.
+
 A non-finite or missing pose gives a hover (all zeros, ``hover=True``) and
 leaves the PID state untouched. The output is never NaN.
 """
@@ -53,10 +65,16 @@ from .pid import PID, PIDGains, wrap_pi
 GAIN_PRESETS: dict[str, dict[str, float]] = {
     "field": {},
     "wind": {"kp_xy": 4.0, "ki_xy": 2.0, "kd_xy": 1.0, "kp_z": 3.0, "ki_z": 1.0, "kd_z": 1.0},
+    "gust": {"kp_xy": 6.0, "ki_xy": 2.0, "kd_xy": 1.5, "kp_z": 3.0, "ki_z": 1.0, "kd_z": 1.0,
+             "kp_yaw": 4.0, "ki_yaw": 1.0, "kd_yaw": 0.0, "dob_gain": 0.4, "max_vel_xy_mps": 0.8},
 }
 """Named gain sets. ``field`` = the original system's gains (the ControlConfig defaults, facts.md).
 ``wind`` = stiffer planar / vertical gains tuned for 10-15 mph gusts (kd damps the motion measured by the
-filtered derivative of the position, on top of PX4's own velocity loop); limits unchanged."""
+filtered derivative of the position, on top of PX4's own velocity loop); limits unchanged.
+``gust`` = the disturbance observer on (module docstring, 0.4 of the estimated disturbance cancelled), stiffer
+planar and yaw gains, and a 0.8 m/s planar limit: in 15 mph gusts the 0.5 m/s field limit is what bounds the
+error (the compensation alone needs more), and a fuller compensation shakes the yaw (rotor torque imbalance of
+the harder manoeuvres); yaw kp 4 / ki 1 without D (kp 8 goes unstable in simulation)."""
 
 
 def with_gains(cfg: ControlConfig, preset: str) -> ControlConfig:
@@ -190,6 +208,61 @@ def within_limits(cmd: VelocityCommand, cfg: ControlConfig, eps: float = 1e-9) -
             and abs(cmd.yaw_rate_radps) <= cfg.max_yaw_rate_radps + eps)
 
 
+class DisturbanceObserver:
+    """Per planar axis (camera X, Y) Kalman filter of ``[p, v, b]`` over the vehicle's velocity loop.
+
+    ``p_{k+1} = p + (v - f) dt``, ``v_{k+1} = v + ((u - v) / tau + b) dt``, ``b`` a random walk; ``u`` =
+    the planar command sent after the previous update (camera axes, feed-forward included), ``f`` = the
+    feed-forward velocity (the camera frame's own motion); measurement = the estimated position.
+    """
+
+    SIGMA_M = 0.004
+    """Position measurement noise (m), the pipeline at 1-2 m."""
+    Q_V = 0.05
+    """Velocity process noise density (m^2/s^3): unmodelled inner-loop behaviour."""
+    Q_B = 2.0
+    """Disturbance random-walk density (m^2/s^5): how fast a gust's acceleration may change."""
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = float(tau_s)
+        self.reset()
+
+    def reset(self) -> None:
+        self.x: np.ndarray | None = None  # (2 axes, 3 states)
+        self.P: np.ndarray | None = None  # (2, 3, 3)
+        self._t_s: float | None = None
+
+    def update(self, p_xy, t_s: float, u_xy, f_xy=(0.0, 0.0)) -> np.ndarray:
+        """New position measurement (2,) at ``t_s`` -> state (2, 3) ``[p, v, b]`` per axis."""
+        z = np.asarray(p_xy, dtype=float)
+        if self.x is None or self._t_s is None:
+            self.x = np.zeros((2, 3))
+            self.x[:, 0] = z
+            self.P = np.tile(np.diag([self.SIGMA_M ** 2, 0.1, 1.0]), (2, 1, 1))
+            self._t_s = t_s
+            return self.x.copy()
+        dt = min(max(t_s - self._t_s, 0.0), 0.1)
+        self._t_s = t_s
+        if dt > 0:
+            tau = self.tau_s
+            F = np.array([[1.0, dt, 0.0], [0.0, 1.0 - dt / tau, dt], [0.0, 0.0, 1.0]])
+            Q = np.diag([1e-8, self.Q_V * dt, self.Q_B * dt])
+            u = np.asarray(u_xy, dtype=float)
+            f = np.asarray(f_xy, dtype=float)
+            self.x = self.x @ F.T
+            self.x[:, 0] -= f * dt
+            self.x[:, 1] += u * dt / tau
+            self.P = F @ self.P @ F.T + Q
+        S = self.P[:, 0, 0] + self.SIGMA_M ** 2
+        K = self.P[:, :, 0] / S[:, None]  # (2, 3)
+        self.x = self.x + K * (z - self.x[:, 0])[:, None]
+        self.P = self.P - K[:, :, None] * self.P[:, 0, :][:, None, :]
+        if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):
+            self.reset()
+            return self.update(p_xy, t_s, u_xy, f_xy)
+        return self.x.copy()
+
+
 D_FILTER_S = 0.05
 """Low-pass time constant of the derivative of the measurement (s)."""
 
@@ -215,6 +288,9 @@ class VelocityController:
         self.last_error: np.ndarray | None = None  # (ex, ey, ez, eyaw) camera frame
         self.last_v_cam: np.ndarray | None = None
         self.last_feedforward_cam: np.ndarray | None = None  # (vx, vy, vz, yaw rate) added, camera axes
+        self.observer = DisturbanceObserver(self.cfg.vel_loop_tau_s)
+        self.last_observer_state: np.ndarray | None = None  # (2, 3) [p, v, b] per planar camera axis
+        self._u_xy = np.zeros(2)  # planar command sent last (camera axes)
 
     @property
     def target(self) -> Target:
@@ -223,6 +299,7 @@ class VelocityController:
     def set_config(self, cfg: ControlConfig) -> None:
         """New gains / limits / target; integrators carried over (bumpless)."""
         self.cfg = cfg
+        self.observer.tau_s = float(cfg.vel_loop_tau_s)
         xy, z, yaw = _gains(cfg)
         self.pid_x.set_gains(xy)
         self.pid_y.set_gains(xy)
@@ -234,6 +311,9 @@ class VelocityController:
             p.reset()
         self.last_error = None
         self.last_v_cam = None
+        self.observer.reset()
+        self.last_observer_state = None
+        self._u_xy = np.zeros(2)
 
     def update(self, result, t_us: int, target: Target | None = None,
                feedforward_cam: tuple | None = None) -> VelocityCommand:
@@ -269,16 +349,24 @@ class VelocityController:
         w = None
         if rates is not None and self.use_rates:
             v, w = rates[0], rates[1]
-        vx_c = self.pid_x.update(tgt.x_m, p[0], t_s, v[0])
-        vy_c = self.pid_y.update(tgt.y_m, p[1], t_s, v[1])
-        vz_c = self.pid_z.update(tgt.z_m, p[2], t_s, v[2])
-        wz = self.pid_yaw.update(tgt.yaw_rad, yaw_rad, t_s, w)
-        self.last_error = np.array([tgt.x_m - p[0], tgt.y_m - p[1], tgt.z_m - p[2], wrap_pi(tgt.yaw_rad - yaw_rad)])
         ff = _feedforward_terms(feedforward_cam, p)
         fx = fy = fz = fw = 0.0
         if ff is not None:
             fx, fy, fz, fw = ff
         self.last_feedforward_cam = None if ff is None else np.array(ff)
+        dob = self.cfg.dob_gain
+        cx = cy = 0.0  # disturbance compensation (camera axes)
+        if dob > 0:
+            xo = self.observer.update(p[:2], t_s, self._u_xy, (fx, fy))
+            self.last_observer_state = xo
+            v = (xo[0, 1] - fx, xo[1, 1] - fy, v[2])  # relative velocity for the planar derivative
+            cx, cy = -dob * self.observer.tau_s * xo[0, 2], -dob * self.observer.tau_s * xo[1, 2]
+        vx_c = self.pid_x.update(tgt.x_m, p[0], t_s, v[0])
+        vy_c = self.pid_y.update(tgt.y_m, p[1], t_s, v[1])
+        vz_c = self.pid_z.update(tgt.z_m, p[2], t_s, v[2])
+        wz = self.pid_yaw.update(tgt.yaw_rad, yaw_rad, t_s, w)
+        self.last_error = np.array([tgt.x_m - p[0], tgt.y_m - p[1], tgt.z_m - p[2], wrap_pi(tgt.yaw_rad - yaw_rad)])
+        fx, fy = fx + cx, fy + cy  # the compensation is limited together with PID + feed-forward
         # planar norm limit in the camera frame (rotation-invariant) on PID + feed-forward; tell the PIDs
         tx, ty = vx_c + fx, vy_c + fy
         n = math.hypot(tx, ty)
@@ -288,6 +376,7 @@ class VelocityController:
             self.pid_x.clamp_output(tx - fx)
             self.pid_y.clamp_output(ty - fy)
         vx_c, vy_c = tx, ty
+        self._u_xy = np.array([tx, ty])
         vz_c += fz
         if abs(vz_c) > self.cfg.max_vel_z_mps:
             self.pid_z.clamp_output(math.copysign(self.cfg.max_vel_z_mps, vz_c) - fz)

@@ -223,7 +223,7 @@ def run(args) -> Report:
     part = getattr(args, "part", "all")
     if runs < 0 or not dur > 0 or (part != "landing" and not winds):
         raise InputError("--runs must be >= 0, --duration > 0 and --winds non-empty")
-    n_jobs = int(getattr(args, "jobs", 1) or 1)
+    n_jobs = int(getattr(args, "jobs", 1))
     if n_jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {n_jobs}")
     results_path = getattr(args, "results", None)

@@ -1,0 +1,76 @@
+"""Disturbance observer: it estimates a gust's acceleration and velocity, and cancelling it cuts the error."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from evperiscope.config import ControlConfig
+from evperiscope.control.controller import DisturbanceObserver, VelocityController, with_gains, within_limits
+
+T0 = 1_700_000_000_000_000
+W = 5000
+TAU = 0.55
+
+
+def test_observer_estimates_velocity_and_a_constant_disturbance_of_a_first_order_loop():
+    rng = np.random.default_rng(3)
+    obs = DisturbanceObserver(TAU)
+    p = np.zeros(2)
+    v = np.zeros(2)
+    b = np.array([0.6, -0.3])  # m/s^2
+    dt = W * 1e-6
+    b_est = []
+    for k in range(1200):  # 6 s
+        u = np.array([0.2 * math.sin(0.7 * k * dt), 0.1])
+        v += ((u - v) / TAU + b) * dt
+        p += v * dt
+        x = obs.update(p + rng.normal(0, 0.003, 2), T0 * 1e-6 + (k + 1) * dt, u)
+        b_est.append(x[:, 2])
+    np.testing.assert_allclose(np.mean(b_est[-200:], axis=0), b, atol=0.05)  # the last second
+    np.testing.assert_allclose(x[:, 1], v, atol=0.03)
+    np.testing.assert_allclose(x[:, 0], p, atol=0.006)
+
+
+def _gusty_loop(cfg: ControlConfig, seconds: float = 20.0, seed: int = 0) -> float:
+    """A first-order velocity loop (PX4-like, tau 0.55 s) hit by gusts; truth = measurement + noise."""
+    rng = np.random.default_rng(seed)
+    c = VelocityController(cfg)
+    dt = W * 1e-6
+    p = np.array([0.0, 0.0, 1.5])
+    v = np.zeros(2)
+    errs = []
+    for k in range(int(seconds / dt)):
+        t = k * dt
+        # gusts: steps of +-1 m/s^2 every 2.5 s plus a slow swing
+        b = np.array([1.0 if int(t / 2.5) % 2 else -0.6, 0.5 * math.sin(0.9 * t)])
+        cmd = c.update_pose(p + rng.normal(0, 0.003, 3), 0.0, T0 + k * W)
+        assert within_limits(cmd, cfg)
+        u = np.array([cmd.vx_mps, cmd.vy_mps])
+        v += ((u - v) / TAU + b) * dt
+        p[:2] += v * dt
+        if t > 2.0:
+            errs.append(math.hypot(p[0], p[1]))
+    return float(np.sqrt(np.mean(np.square(errs))))
+
+
+def test_cancelling_the_estimated_disturbance_cuts_the_gust_error():
+    base = with_gains(ControlConfig(), "wind")
+    off = _gusty_loop(base)
+    on = _gusty_loop(dataclasses.replace(base, dob_gain=1.0))
+    assert off > 0.05
+    assert on < 0.75 * off
+
+
+def test_observer_off_by_default_and_reset_with_the_controller():
+    c = VelocityController(ControlConfig())
+    c.update_pose((0.1, 0.0, 1.5), 0.0, T0)
+    assert c.last_observer_state is None  # field gains: no observer
+    g = VelocityController(with_gains(ControlConfig(), "gust"))
+    for k in range(10):
+        g.update_pose((0.1, 0.0, 1.5), 0.0, T0 + k * W)
+    assert g.last_observer_state is not None and np.all(np.isfinite(g.last_observer_state))
+    g.reset()
+    assert g.last_observer_state is None and g.observer.x is None
