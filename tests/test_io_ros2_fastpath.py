@@ -92,6 +92,8 @@ def test_clipped_decode_equals_reference_decode(n, frame_id):
     assert srt == bool(np.all(np.diff(ref["t"]) >= 0))
     if w:
         assert (first, last) == (int(ref["t"][0]), int(ref["t"][-1]))
+    # the counting pass of info() sees the same events without decoding them
+    assert cdr.event_array_scan(buf, layout, W, H) == (w, oob, int(np.count_nonzero(ref["p"])), srt, first, last)
     # no sensor size: nothing clipped
     w2, oob2, *_ = cdr.decode_event_array_clipped(buf, layout, np.empty(n, EVENT_DTYPE), 0, None, None)
     assert (w2, oob2) == (n, 0)
@@ -239,8 +241,8 @@ def test_info_is_cached_until_the_file_changes(tmp_path, monkeypatch):
                      rng.integers(0, 2, 5000))
     p = _write(tmp_path / "c.mcap", [ev[:2500], ev[2500:]], rng)
     scans = []
-    real = McapEventSource._array_batches
-    monkeypatch.setattr(McapEventSource, "_array_batches",
+    real = McapEventSource._scan_sorted
+    monkeypatch.setattr(McapEventSource, "_scan_sorted",
                         lambda self, *a, **kw: scans.append(1) or real(self, *a, **kw))
     src = McapEventSource(p)
     with src:

@@ -256,6 +256,56 @@ def decode_event_array_clipped(buf, layout, out: np.ndarray, pos: int, width: in
     return int(w), int(oob), bool(ordered), int(first), int(last)
 
 
+@njit(cache=True, nogil=True)
+def _scan_kernel(raw, start, n, width, height):  # pragma: no cover - compiled
+    """(inside, ON inside, sorted, first t, last t) of the events inside ``width x height`` (nothing written)."""
+    m = 0
+    on = 0
+    in_order = True
+    first = np.int64(0)
+    last = np.int64(0)
+    for k in range(n):
+        if k == 0:
+            o = start
+            so = o + 4
+        else:
+            o = start + _FIRST_SIZE + _STRIDE * (k - 1)
+            so = o + 6
+        x = np.uint32(raw[o]) | (np.uint32(raw[o + 1]) << 8)
+        y = np.uint32(raw[o + 2]) | (np.uint32(raw[o + 3]) << 8)
+        if x >= width or y >= height:
+            continue
+        sec = np.int64(np.int32(np.uint32(raw[so]) | (np.uint32(raw[so + 1]) << 8) | (np.uint32(raw[so + 2]) << 16)
+                                | (np.uint32(raw[so + 3]) << 24)))
+        ns = np.int64(np.uint32(raw[so + 4]) | (np.uint32(raw[so + 5]) << 8) | (np.uint32(raw[so + 6]) << 16)
+                      | (np.uint32(raw[so + 7]) << 24))
+        t = sec * 1000000 + ns // 1000
+        if m == 0:
+            first = t
+        elif t < last:
+            in_order = False
+        last = t
+        if raw[so + 8] != 0:
+            on += 1
+        m += 1
+    return m, on, in_order, first, last
+
+
+def event_array_scan(buf, layout, width: int | None, height: int | None) -> tuple[int, int, int, bool, int, int]:
+    """Count an EventArray without decoding it: ``(inside, outside, ON inside, sorted, first_t, last_t)``.
+
+    The same numbers as counting the output of :func:`decode_event_array_clipped` (one compiled pass
+    over the bytes, nothing written); ``first_t`` / ``last_t`` are 0 when no event is inside.
+    """
+    n, start = layout[4], layout[5]
+    if n == 0:
+        return 0, 0, 0, True, 0, 0
+    w_lim = _NO_LIMIT if not width else int(width)
+    h_lim = _NO_LIMIT if not height else int(height)
+    m, on, ordered, first, last = _scan_kernel(np.frombuffer(buf, dtype=np.uint8), start, n, w_lim, h_lim)
+    return int(m), int(n - m), int(on), bool(ordered), int(first), int(last)
+
+
 def _decode_event_array(buf, layout, out, engine: str = "numba"):
     stamp_ns, slen, height, width, n, start = layout
     header = Header(stamp_ns, bytes(buf[16:16 + max(slen - 1, 0)]).decode("utf-8", errors="replace"))
@@ -399,5 +449,5 @@ def encode_event_packet(payload, width: int, height: int, encoding: str, time_ba
 
 
 __all__ = ["Header", "EventPacketMsg", "parse_header", "decode_event_array", "decode_event_array_clipped",
-           "event_array_count", "encode_event_array",
+           "event_array_scan", "event_array_count", "encode_event_array",
            "event_array_times_range", "parse_event_packet", "encode_event_packet", "EVENT_DTYPE"]

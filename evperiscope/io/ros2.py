@@ -827,37 +827,44 @@ class _Ros2EventSource(EventSource):
     def _scan_sorted(self, bar) -> tuple[int, int, int | None, int | None] | None:
         """``(n, n_on, first t, last t)`` of an EventArray topic in one pass without the reorder buffer.
 
-        Exact when the stream is in time order (then the reorder buffer changes
-        nothing); None as soon as a batch is out of order (the caller scans
-        through :meth:`chunks` instead).
+        Counts each message in one compiled pass over its bytes (nothing
+        decoded into arrays; MCAP chunks decompressed ahead on every core:
+        nothing else runs meanwhile). Exact when the stream is in time order
+        (then the reorder buffer changes nothing); None as soon as a message
+        is out of order (the caller scans through :meth:`chunks` instead).
         """
+        bag = self._require_open()
         self.stats = StreamStats()
         self.n_triggers = 0
         self.decoder = _EventDecoder(self.msgtype)
         n = n_on = 0
         t0 = t1 = None
-        # nothing else runs meanwhile: decompress on every core
-        workers = max(1, min(4, os.cpu_count() or 1)) if self._threaded() else 1
-
-        def make():
-            return self._array_batches(workers=workers)
-        batches = prefetch(make) if self._threaded() else make()
+        workers = max(1, min(4, os.cpu_count() or 1)) if self.prefetch else 1
+        scan, layout_of = cdr.event_array_scan, cdr._event_array_layout
+        width, height = self.width, self.height
+        msgs = bag.messages({self.topic}, workers=workers)
+        pending = 0
         try:
-            for batch, ordered, oob in batches:
-                self.stats.out_of_bounds += oob
-                m = batch.shape[0]
+            for _, msgtype, _, data in msgs:
+                if msgtype != self.msgtype:
+                    raise InputError(f"topic {self.topic} changes message type to {msgtype!r}")
+                m, out, on, ordered, first, last = scan(data, layout_of(data), width, height)
+                self.stats.out_of_bounds += out
                 if m == 0:
                     continue
-                t = batch["t"]
-                if not ordered or (t1 is not None and int(t[0]) < t1):
+                if not ordered or (t1 is not None and first < t1):
                     return None
                 n += m
-                n_on += int(np.count_nonzero(batch["p"]))
-                t0 = int(t[0]) if t0 is None else t0
-                t1 = int(t[-1])
-                bar.update(m)
+                n_on += on
+                t0 = first if t0 is None else t0
+                t1 = last
+                pending += m
+                if pending >= 200_000:
+                    bar.update(pending)
+                    pending = 0
         finally:
-            batches.close()
+            msgs.close()
+        bar.update(pending)
         self._finish()
         return n, n_on, t0, t1
 
