@@ -92,10 +92,6 @@ class SensorParams:
         return replace(self, shot_noise_hz=5.0)
 
 
-_STATE_DTYPE = np.dtype([("l_ref", np.float32), ("c_on", np.float32), ("c_off", np.float32), ("leak", np.float32),
-                         ("t_ready", np.float64), ("stamp", np.int64)])
-
-
 class EventSensor:
     """Per-pixel state of the sensor and the per-window readout.
 
@@ -114,17 +110,13 @@ class EventSensor:
         n = self.width * self.height
         self.rng = np.random.default_rng(seed)
         p = self.params
-        # per-pixel state interleaved (one 32-byte record per pixel: the scans touch one cache line per
-        # pixel, not six); the attributes below are views of its fields
-        self._state = st = np.zeros(n, dtype=_STATE_DTYPE)
-        self.c_on, self.c_off, self.leak_per_us = st["c_on"], st["c_off"], st["leak"]
-        self.l_ref, self.t_ready, self.stamp = st["l_ref"], st["t_ready"], st["stamp"]
-        self.c_on[:] = np.maximum(p.c_min, self.rng.normal(p.c_on, p.c_sigma, n)).astype(np.float32)
-        self.c_off[:] = np.maximum(p.c_min, self.rng.normal(p.c_off, p.c_sigma, n)).astype(np.float32)
+        self.c_on = np.maximum(p.c_min, self.rng.normal(p.c_on, p.c_sigma, n)).astype(np.float32)
+        self.c_off = np.maximum(p.c_min, self.rng.normal(p.c_off, p.c_sigma, n)).astype(np.float32)
         leak = p.leak_rate_hz * (1 + p.leak_jitter * self.rng.standard_normal(n))
-        self.leak_per_us[:] = (np.maximum(leak, 0.0) * p.c_on * 1e-6).astype(np.float32)
+        self.leak_per_us = (np.maximum(leak, 0.0) * p.c_on * 1e-6).astype(np.float32)
         self._leak_acc_us = 0.0
-        self.t_ready[:] = -1e18
+        self.l_ref = np.zeros(n, np.float32)
+        self.t_ready = np.full(n, -1e18)
         # initial reference below the level by U(0, 1) C_on: the stationary state of a leaking pixel,
         # so leak events start at their steady rate instead of in a burst
         self._ref_offset = -self.rng.uniform(0.0, 1.0, n) * self.c_on
@@ -133,6 +125,7 @@ class EventSensor:
         lo, hi = p.hot_pixel_rate_hz
         self.hot_rate_hz = np.exp(self.rng.uniform(np.log(lo), np.log(hi), n_hot)) if n_hot else np.zeros(0)
         self.hot_pol = self.rng.integers(0, 2, n_hot).astype(np.int8)
+        self.stamp = np.zeros(n, dtype=np.int64)
         self._occ = self._polbm = self._summ = np.zeros(0, np.uint64)  # readout bitmaps, kept all zero
         self._keys = self._keys_tmp = np.zeros(0, np.int64)
         self._o_i, self._o_t, self._o_p = np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros(0, np.int8)
@@ -481,9 +474,18 @@ def _predict(K0, K1, T0, T1, lref, con, coff, leak, tc_out):
     """First crossing time of each pixel's key-frame ramp over [T0, T1] (-1 if none)."""
     for p in range(K0.shape[0]):
         lk = np.float64(leak[p])
-        t, _ = _ramp_crossing(np.float64(K0[p]) + lk * T0, np.float64(K1[p]) + lk * T1, T0, T1, T0, T1,
-                              np.float64(lref[p]),
-                              np.float64(con[p]), np.float64(coff[p]))
+        s0 = np.float64(K0[p]) + lk * T0
+        s1 = np.float64(K1[p]) + lk * T1
+        lr = np.float64(lref[p])
+        c_on = np.float64(con[p])
+        c_off = np.float64(coff[p])
+        mx = s0 if s0 > s1 else s1
+        mn = s0 if s0 < s1 else s1
+        # clearly quiet (1e-9 log units from a threshold, far above the ramp's rounding): no crossing
+        if mx - lr < c_on - 1e-9 and mn - lr > -c_off + 1e-9:
+            tc_out[p] = -1.0
+            continue
+        t, _ = _ramp_crossing(s0, s1, T0, T1, T0, T1, lr, c_on, c_off)
         tc_out[p] = t
 
 
