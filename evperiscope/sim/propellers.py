@@ -88,13 +88,24 @@ _ANG = np.linspace(0, 2 * np.pi, 24, endpoint=False)
 _UNIT_CIRCLE = np.stack([np.cos(_ANG), np.sin(_ANG), np.zeros_like(_ANG)], axis=1)
 
 
-def disc_bboxes(cam, rotors: list[Rotor], margin_px: int = 2) -> list[tuple[int, int, int, int] | None]:
-    """(u0, v0, u1, v1) half-open pixel box of each projected disc (None if not visible); one projection call."""
+def disc_rim_points(rotors: list[Rotor]) -> np.ndarray:
+    """(24 * n_rotors, 3) points just outside each disc's rim, camera frame (what :func:`disc_bboxes` projects)."""
+    circ = _UNIT_CIRCLE
+    return np.concatenate([(circ * (rt.radius_m * 1.03)) @ rt.R_cam_prop.T + rt.center_cam for rt in rotors])
+
+
+def disc_bboxes(cam, rotors: list[Rotor], margin_px: int = 2,
+                projected=None) -> list[tuple[int, int, int, int] | None]:
+    """(u0, v0, u1, v1) half-open pixel box of each projected disc (None if not visible); one projection call.
+
+    ``projected``: optional ``(points, uv)`` = (:func:`disc_rim_points`, their ``cam.project``)."""
     if not rotors:
         return []
-    circ = _UNIT_CIRCLE
-    pts = np.concatenate([(circ * (rt.radius_m * 1.03)) @ rt.R_cam_prop.T + rt.center_cam for rt in rotors])
-    uv = cam.project(pts).reshape(len(rotors), 24, 2)
+    if projected is None:
+        pts = disc_rim_points(rotors)
+        uv = cam.project(pts).reshape(len(rotors), 24, 2)
+    else:
+        pts, uv = projected[0], projected[1].reshape(len(rotors), 24, 2)
     z = pts[:, 2].reshape(len(rotors), 24)
     bad = np.any(z <= 0.02, axis=1) | ~np.isfinite(uv).all(axis=(1, 2))
     lo = np.floor(uv.min(axis=1))

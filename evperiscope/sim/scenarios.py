@@ -135,11 +135,11 @@ class ScriptedPilot:
         nxy = math.hypot(vw[0], vw[1])
         if nxy > vmax:
             vw[:2] *= vmax / nxy
-        vw[2] = float(np.clip(vw[2], -0.6, 0.8))
+        vw[2] = min(max(float(vw[2]), -0.6), 0.8)  # np.clip's value, without its per-call overhead
         c, s = math.cos(yaw), math.sin(yaw)
         bx, by = c * vw[0] + s * vw[1], -s * vw[0] + c * vw[1]
         err = (self.yaw_target - yaw + math.pi) % (2 * math.pi) - math.pi
-        return VelocityCommand(int(t_us), float(bx), float(by), float(vw[2]), float(np.clip(1.0 * err, -0.5, 0.5)))
+        return VelocityCommand(int(t_us), float(bx), float(by), float(vw[2]), min(max(1.0 * err, -0.5), 0.5))
 
     def command(self, t_us: int, t_s: float, quad, cam_world: np.ndarray, v_ugv=(0.0, 0.0, 0.0)):
         scn = self.scn

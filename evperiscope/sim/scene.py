@@ -261,11 +261,7 @@ def _subdivide(poly: np.ndarray, step_m: float = 0.01, closed: bool = True) -> n
 _DENSE_CACHE: dict = {}
 
 
-def render_silhouette(cam, T_cam_obj: np.ndarray, parts: list[Part], margin_px: int = 3):
-    """Anti-aliased coverage of the parts: (u0, v0, coverage float32 patch) or None if out of view."""
-    import cv2
-
-    R, t = T_cam_obj[:3, :3], T_cam_obj[:3, 3]
+def _dense_parts(parts: list[Part]):
     key = tuple(id(p) for p in parts)
     hit = _DENSE_CACHE.get(key)
     if hit is None:
@@ -274,9 +270,28 @@ def render_silhouette(cam, T_cam_obj: np.ndarray, parts: list[Part], margin_px: 
         if len(_DENSE_CACHE) > 64:
             _DENSE_CACHE.clear()
         _DENSE_CACHE[key] = hit
-    dense_all, sizes, _ = hit
-    pts_all = dense_all @ R.T + t
-    uv_all = cam.project(pts_all)
+    return hit
+
+
+def silhouette_points(T_cam_obj: np.ndarray, parts: list[Part]) -> np.ndarray:
+    """The parts' outline points in the camera frame (what :func:`render_silhouette` projects)."""
+    dense_all = _dense_parts(parts)[0]
+    return dense_all @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+
+
+def render_silhouette(cam, T_cam_obj: np.ndarray, parts: list[Part], margin_px: int = 3, projected=None):
+    """Anti-aliased coverage of the parts: (u0, v0, coverage float32 patch) or None if out of view.
+
+    ``projected``: optional ``(points, uv)`` = (:func:`silhouette_points`, their ``cam.project``), e.g. from
+    one projection call shared with other geometry (projection is element-wise: same pixels)."""
+    import cv2
+
+    _, sizes, _ = _dense_parts(parts)
+    if projected is None:
+        pts_all = silhouette_points(T_cam_obj, parts)
+        uv_all = cam.project(pts_all)
+    else:
+        pts_all, uv_all = projected
     # a part is drawn only if all its points are in front of the camera and project (one vectorized test)
     bad = (pts_all[:, 2] <= 0.02) | ~np.isfinite(uv_all).all(axis=1)
     bad_part = np.logical_or.reduceat(bad, sizes[:-1])

@@ -35,9 +35,9 @@ from ..errors import InputError
 from ..events import EVENT_DTYPE, empty_events
 from ..geometry import QuadGeometry, invert_T, make_T, rot_z
 from ..messages import VelocityCommand
-from .propellers import PropellerParams, Rotor, disc_bboxes, rotor_overrides
+from .propellers import PropellerParams, Rotor, disc_bboxes, disc_rim_points, rotor_overrides
 from .scenarios import Scenario, ScriptedPilot, get_scenario, list_scenarios  # noqa: F401  (re-export)
-from .scene import DiscOccluder, Lighting, Sky, composite, render_silhouette, uav_parts
+from .scene import DiscOccluder, Lighting, Sky, composite, render_silhouette, silhouette_points, uav_parts
 from .sensor_model import EventSensor, SensorParams, fill_prev, fill_sky
 
 T0_US = 1_700_000_000_000_000
@@ -50,6 +50,9 @@ WINDOW_US = 5000
 def T_ugv_cam() -> np.ndarray:
     """Mounting of the event camera on the UGV (contract): identity rotation, 0.35 m up."""
     return make_T(np.eye(3), (0.0, 0.0, CAM_HEIGHT_M))
+
+
+_T_UGV_CAM = T_ugv_cam()  # the same, made once (the per-window geometry reads it)
 
 
 @dataclass
@@ -272,7 +275,7 @@ class Simulator:
         return x + v * math.cos(yaw) * dt, y + v * math.sin(yaw) * dt, yaw
 
     def _T_world_cam(self, t_s: float) -> np.ndarray:
-        return self._T_world_ugv(t_s) @ T_ugv_cam()
+        return self._T_world_ugv(t_s) @ _T_UGV_CAM
 
     @property
     def done(self) -> bool:
@@ -342,7 +345,7 @@ class Simulator:
             iq.step(self.window_us * 1e-6, icmd, iwind)
         # ---------------------------------------------------------- geometry at t1
         T_world_ugv = self._T_world_ugv(t1_s)
-        T_world_cam = T_world_ugv @ T_ugv_cam()
+        T_world_cam = T_world_ugv @ _T_UGV_CAM
         T_cam_world = invert_T(T_world_cam)
         T_world_body = quad.T_world_body
         T_cam_body = T_cam_world @ T_world_body
@@ -396,16 +399,24 @@ class Simulator:
                                     int(self.geometry.spin_directions[i]), float(rpm[i]) * 2 * math.pi / 60,
                                     float(t0 - T0_US), self.prop_params, float(self._pwm_phase[(4 * which + i) % 8])))
                 rotor_depth.append(depth)
-            patch = render_silhouette(self.camera, T_cb, self.parts)
+        occluders = self._occluders(t1_s, T_cam_body)
+        # every outline point of the window in one projection call (element-wise: the same pixels as one call each)
+        shapes = [(silhouette_points(T_cb, self.parts), self.parts) for T_cb, _, _, _ in bodies]
+        shapes += [(silhouette_points(occ.T_cam_obj, occ_parts), occ_parts)
+                   for occ in occluders for occ_parts in [occ.parts()]]
+        pts = [p for p, _ in shapes] + [disc_rim_points(rotors)]
+        uv = self.camera.project(np.concatenate(pts))
+        cuts = np.cumsum([p.shape[0] for p in pts])[:-1]
+        uvs = np.split(uv, cuts)
+        for k, (p_k, parts_k) in enumerate(shapes):
+            patch = render_silhouette(self.camera, None, parts_k, projected=(p_k, uvs[k]))
             if patch is not None:
                 regions.append(_patch_box(patch))
-                layers.append((patch, L.body_intensity, depth - 0.01))
-        for occ in self._occluders(t1_s, T_cam_body):
-            patch = render_silhouette(self.camera, occ.T_cam_obj, occ.parts())
-            if patch is not None:
-                regions.append(_patch_box(patch))
-                layers.append((patch, L.occluder_intensity, float(occ.center_cam[2])))
-        boxes = disc_bboxes(self.camera, rotors)
+                if k < len(bodies):
+                    layers.append((patch, L.body_intensity, bodies[k][0][2, 3] - 0.01))
+                else:
+                    layers.append((patch, L.occluder_intensity, float(occluders[k - len(bodies)].center_cam[2])))
+        boxes = disc_bboxes(self.camera, rotors, projected=(pts[-1], uvs[-1]))
         regions.extend(bx for bx in boxes if bx is not None)
         # ---------------------------------------------------------- slow field (lazy: only the scanned pixels)
         sky_key = self.sky.key(b)
