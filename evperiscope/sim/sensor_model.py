@@ -358,10 +358,32 @@ def tick_table(ticks: np.ndarray, a: float, b: float) -> tuple[np.ndarray, int]:
     """Lookup table of :func:`_first_tick_at_or_after` over the integer microseconds of [a, b]:
     ``tab[ceil(t) - c0]`` is the first tick at or after ``t`` (exact for integer-valued ticks, which
     the readout clock gives; other ticks get an empty table and the binary search)."""
-    if ticks.shape[0] == 0 or not np.all(ticks == np.floor(ticks)) or not (b - a < 1e6):
+    if ticks.shape[0] == 0 or not (b - a < 1e6) or not _integral(ticks):
         return np.zeros(0, np.int64), 0
-    c0 = int(np.floor(a))
-    return np.searchsorted(ticks, np.arange(c0, int(np.ceil(b)) + 2, dtype=np.float64), side="left"), c0
+    c0 = int(math.floor(a))
+    tab = np.empty(int(math.ceil(b)) + 2 - c0, np.int64)
+    _fill_tick_table(ticks, c0, tab)
+    return tab, c0
+
+
+@njit(cache=True)
+def _integral(x):
+    for i in range(x.shape[0]):
+        if x[i] != np.floor(x[i]):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _fill_tick_table(ticks, c0, tab):
+    """tab[i] = index of the first tick >= c0 + i (ticks sorted; np.searchsorted(ticks, c0 + i, "left"))."""
+    k = 0
+    nt = ticks.shape[0]
+    for i in range(tab.shape[0]):
+        c = np.float64(c0 + i)
+        while k < nt and ticks[k] < c:
+            k += 1
+        tab[i] = k
 
 
 @njit(cache=True)
