@@ -209,7 +209,7 @@ def test_death_buckets_hold_every_pixel_of_the_image_alive_at_once():
         # float32 vs float64 at the floor: a handful of pixels may go either way
         assert abs(fd.n_live - n_ref) <= max(2, n_ref // 10000), (k, fd.n_live, n_ref)
         assert fd.meta[0] >= 0
-    assert fd.n_live == 0 and int(np.count_nonzero(fd.flag)) == 0
+    assert fd.n_live == 0 and int(np.count_nonzero(fd.acc)) == 0
 
 
 def test_compiled_ekf_step_equals_filterpy():

@@ -17,10 +17,11 @@ but nothing walks the whole set of non-zero pixels per window:
   fell by more than one window's decay: then (rarely) the whole image is
   scanned.
 
-Per pixel the hot path keeps 5 bytes (float32 accumulator, one flag byte: live,
-touched in this window) and per raw pixel one 8-byte record (rectified index,
-area weight): the image's state is mostly out of cache when a window starts, so
-the cost is the cache lines touched. The sums are recomputed exactly at every
+Per pixel the hot path keeps 4 bytes, the float32 accumulator: a pixel is live
+(S > floor) when its accumulator is non-zero, and during a window the sign bit
+marks the pixels already touched in it (restored before the window returns); per
+raw pixel one 8-byte record (rectified index, area weight). The image's state is
+mostly out of cache when a window starts, so the cost is the cache lines touched. The sums are recomputed exactly at every
 renormalization of the accumulator (every ``RENORM_TAUS`` tau), which bounds
 float drift. Per window the cost is O(events + pixels dying + pixels above the
 threshold).
@@ -44,8 +45,6 @@ RAW_SUM_EVENTS_PER_PIXEL = 1
 """Windows with at least this many events per live pixel take :func:`_scatter_raw` (time weights summed
 per raw pixel first); sparser windows the direct :func:`_scatter`. Both give S to float rounding."""
 
-LIVE = np.uint8(1)
-TOUCHED = np.uint8(2)
 
 
 @njit(cache=True, nogil=True)
@@ -63,9 +62,11 @@ def _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring):
 
 
 @njit(cache=True, nogil=True, inline="never")
-def _scatter(acc, flag, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height):
+def _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height):
     """Add one window's event weights; lists the pixels touched for the first time in this window
-    (``cand[:nc]``) with their values before it (``old[:nc]``), marks them TOUCHED. Returns ``nc``.
+    (``cand[:nc]``) with their values before it (``old[:nc]``). Returns ``nc``.
+
+    A touched pixel's accumulator holds minus its value until the window ends (see the module docstring).
 
     Branch-free bookkeeping: every event writes its pixel and old value into the next free slot
     of ``cand`` / ``old`` and the slot is kept only on the first touch (``cand`` has one spare slot).
@@ -90,17 +91,15 @@ def _scatter(acc, flag, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, 
         d = ev[i].t - t0
         d = min(max(d, 0), nl - 1)
         a = acc[j]
-        f = flag[j]
-        flag[j] = f | TOUCHED
         cand[nc] = j
         old[nc] = a
-        nc += np.int64((f & TOUCHED) == 0)
-        acc[j] = a + np.float32(base * lut[d] * wgt)
+        nc += np.int64(a >= 0.0)
+        acc[j] = -(abs(a) + np.float32(base * lut[d] * wgt))
     return nc
 
 
 @njit(cache=True, nogil=True, inline="never")
-def _scatter_raw(acc, flag, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height):
+def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height):
     """:func:`_scatter` for dense windows (many events per pixel).
 
     Per event only the time weight ``lut[t - t0]`` is summed, in float64, on the event's *raw* pixel
@@ -136,12 +135,10 @@ def _scatter_raw(acc, flag, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw,
             j = r
             wgt = 1.0
         a = acc[j]
-        f = flag[j]
-        flag[j] = f | TOUCHED
         cand[nc] = j
         old[nc] = a
-        nc += np.int64((f & TOUCHED) == 0)
-        acc[j] = a + np.float32(base * tw * wgt)
+        nc += np.int64(a >= 0.0)
+        acc[j] = -(abs(a) + np.float32(base * tw * wgt))
     return nc
 
 
@@ -165,7 +162,7 @@ def _push(b, j, chunks, cnext, bhead, btail, bfill, free, meta):
 
 
 @njit(cache=True, nogil=True)
-def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_prev, cand, old, racc, rlist,
+def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_prev, cand, old, racc, rlist,
             sums, ev, t0, t1, k, t_ref, lut, base, lki, lkw, use_tab, width, height, tau_us, floor, k_std, peak_frac,
             thr_prev, margin, ring, raw_sum):
     """One window. ``sums`` = [n, S1, S2] over live pixels in accumulator units (updated in place).
@@ -177,22 +174,20 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
     s1 = sums[1]
     s2 = sums[2]
     if raw_sum:
-        nc = _scatter_raw(acc, flag, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height)
+        nc = _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height)
     else:
-        nc = _scatter(acc, flag, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height)
+        nc = _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height)
     # running sums and new live pixels, once per touched pixel (not per event); the touched pixels' peak
     amax = 0.0
     for q in range(nc):
         j = cand[q]
         a = np.float64(old[q])
-        an = np.float64(acc[j])
+        an = -np.float64(acc[j])
         s1 += an - a
         s2 += an * an - a * a
         if an > amax:
             amax = an
-        f = flag[j]
-        if (f & LIVE) == 0:
-            flag[j] = f | LIVE
+        if a == 0.0:  # was not live
             n_live += 1
             d = _death_window(an, t_ref, t1, k, w_us, tau_us, floor, ring)
             if d <= k:
@@ -211,13 +206,12 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
         m = fill_last if c == last else chunks.shape[1]
         for q in range(m):
             j = chunks[c, q]
-            a = np.float64(acc[j])
+            a = abs(np.float64(acc[j]))
             if a * scale <= floor:
                 s1 -= a
                 s2 -= a * a
                 n_live -= 1
                 acc[j] = 0.0
-                flag[j] = flag[j] & TOUCHED
             else:
                 d = _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring)
                 if d <= k:
@@ -232,7 +226,7 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
     sums[2] = s2
     if n_live <= 0:
         for q in range(nc):
-            flag[cand[q]] &= LIVE
+            acc[cand[q]] = abs(acc[cand[q]])
         return 0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, np.zeros((0, 0), dtype=np.uint8), False
     mean = scale * s1 / n_live
     var = scale * scale * s2 / n_live - mean * mean
@@ -240,12 +234,11 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
     # candidates: touched now, or above the threshold last window
     for q in range(n_above_prev):
         j = above[q]
-        f = flag[j]
-        if f == LIVE:  # live and not touched yet
-            flag[j] = f | TOUCHED
+        a = acc[j]
+        if a > 0.0:  # live and not touched yet
+            acc[j] = -a
             cand[nc] = j
             nc += 1
-            a = np.float64(acc[j])
             if a > amax:
                 amax = a
     vmax = amax * scale  # (a touched pixel that died in the bucket above holds at most the floor)
@@ -260,11 +253,11 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
     v1 = -1
     if full:
         for q in range(nc):
-            flag[cand[q]] &= LIVE
+            acc[cand[q]] = abs(acc[cand[q]])
         npix = width * height
         vmax2 = 0.0
         for j in range(npix):
-            if flag[j] & LIVE:
+            if acc[j] != 0.0:
                 v = np.float64(acc[j]) * scale
                 if v > vmax2:
                     vmax2 = v
@@ -273,7 +266,7 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
         if vmax > 0 and thr > peak_frac * vmax:
             thr = peak_frac * vmax
         for j in range(npix):
-            if (flag[j] & LIVE) and np.float64(acc[j]) * scale > thr:
+            if acc[j] != 0.0 and np.float64(acc[j]) * scale > thr:
                 above[na] = j
                 na += 1
                 v = j // width
@@ -286,8 +279,9 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
         # one pass: above the threshold, its bounding box, and the touched marks cleared
         for q in range(nc):
             j = cand[q]
-            flag[j] &= LIVE
-            if np.float64(acc[j]) * scale > thr:
+            a = abs(acc[j])
+            acc[j] = a
+            if np.float64(a) * scale > thr:
                 above[na] = j
                 na += 1
                 v = j // width
@@ -312,13 +306,13 @@ def _kernel(acc, flag, chunks, cnext, bhead, btail, bfill, free, meta, above, n_
 
 
 @njit(cache=True, nogil=True)
-def _renormalize(acc, flag, factor, sums):
+def _renormalize(acc, factor, sums):
     """Multiply the live pixels by ``factor`` and recompute the sums exactly (dense, every few tau)."""
     n = 0
     s1 = 0.0
     s2 = 0.0
     for j in range(acc.shape[0]):
-        if flag[j] != 0:
+        if acc[j] != 0.0:
             a = np.float32(acc[j] * factor)
             acc[j] = a
             n += 1
@@ -354,7 +348,6 @@ class FastDecay:
         self.width, self.height = int(width), int(height)
         n = self.width * self.height
         self.acc = np.zeros(n, dtype=np.float32)
-        self.flag = np.zeros(n, dtype=np.uint8)  # bit 0: live (S > floor), bit 1: touched in this window
         n_chunks = n // CHUNK + RING + 2
         self.chunks = np.zeros((n_chunks, CHUNK), dtype=np.int32)
         self.cnext = np.full(n_chunks, -1, dtype=np.int32)
@@ -375,7 +368,6 @@ class FastDecay:
 
     def reset(self) -> None:
         self.acc[:] = 0.0
-        self.flag[:] = 0
         self.bhead[:] = -1
         self.btail[:] = -1
         self.bfill[:] = 0
@@ -425,7 +417,7 @@ class FastDecay:
             self.t_ref_us = int(t0_us)
         elif (t1_us - self.t_ref_us) > RENORM_TAUS * tau_us:
             f = math.exp(-(t0_us - self.t_ref_us) / tau_us)
-            _renormalize(self.acc, self.flag, f, self.sums)
+            _renormalize(self.acc, f, self.sums)
             self.t_ref_us = int(t0_us)
         w = max(1, int(t1_us - t0_us))
         lut = self._lut_for(w, tau_us)
@@ -434,7 +426,7 @@ class FastDecay:
         self.k += 1
         ev = events if events.shape[0] else _EMPTY
         raw = ev.shape[0] >= RAW_SUM_EVENTS_PER_PIXEL * max(self.n_live, 1000)
-        out = _kernel(self.acc, self.flag, self.chunks, self.cnext, self.bhead, self.btail, self.bfill, self.free,
+        out = _kernel(self.acc, self.chunks, self.cnext, self.bhead, self.btail, self.bfill, self.free,
                       self.meta, self.above, self.n_above, self.cand, self.old, self.racc, self.rlist, self.sums, ev,
                       np.int64(t0_us), np.int64(t1_us), np.int64(self.k), float(self.t_ref_us), lut, base, lki, lkw,
                       use, self.width, self.height, tau_us, float(floor), float(threshold_k), float(peak_fraction),
@@ -449,7 +441,7 @@ class FastDecay:
 
     def snapshot(self) -> DecaySnapshot:
         """The non-zero pixels of S now (a dense scan: for viewers, not for the hot path)."""
-        idx = np.flatnonzero(self.flag).astype(np.int32)
+        idx = np.flatnonzero(self.acc).astype(np.int32)
         scale = math.exp(-(self.t_end_us - self.t_ref_us) / self.tau_us) if self.t_end_us is not None else 1.0
         val = (self.acc[idx].astype(np.float64) * scale).astype(np.float32)
         return DecaySnapshot(self.width, self.height, idx, val)
