@@ -192,3 +192,43 @@ def test_readout_sort_paths_agree_and_first_source_wins():
     assert a.shape[0] > 1000 and np.array_equal(a, b)
     key = (a["t"] - T0) * (w * h) + a["y"].astype(np.int64) * w + a["x"]
     assert np.all(np.diff(key) > 0)  # sorted by (time, row, column), one event per pixel and frame
+
+
+def test_numba_blade_and_blend_arithmetic_is_bit_identical_to_numpy():
+    """The kernels that replaced numpy expressions keep their exact arithmetic (outputs byte-identical by seed)."""
+    from evperiscope.sim.propellers import _blade_geometry, _blade_levels
+    from evperiscope.sim.scene import _blend_arg
+
+    rng = np.random.default_rng(3)
+    pp = PropellerParams(led=True)
+    m = 5000
+    radius = np.array([0.0889, 0.07])
+    which = rng.integers(0, 2, m).astype(np.int32)
+    r = rng.uniform(0.14, 1.0, m) * radius[which]
+    rng_m = rng.uniform(0.3, 7.0, m)
+    fpx = 356.8
+    arg, w_pix, rf = np.empty(m), np.empty(m), np.empty(m)
+    _blade_geometry(r, rng_m, which, radius, fpx, pp.hub_radius_frac, pp.r_chord_max_frac, pp.chord_root_m,
+                    pp.chord_max_m - pp.chord_root_m, max(pp.r_chord_max_frac - pp.hub_radius_frac, 1e-6),
+                    pp.chord_max_m, pp.chord_tip_m - pp.chord_max_m, max(1 - pp.r_chord_max_frac, 1e-6), arg, w_pix, rf)
+    assert np.array_equal(rf, r / radius[which])
+    assert np.array_equal(arg, 0.5 * pp.chord_m(r / radius[which]) / r)
+    assert np.array_equal(w_pix, 0.5 * (rng_m / fpx) / r)
+    w_blade = np.arctan(arg)
+    S1 = rng.normal(-1.0, 1.5, m).astype(np.float32)
+    i_dark = np.exp(np.log(0.002))
+    w_eff, xb, xo = np.empty(m), np.empty(m), np.empty(m)
+    share = min(1.0, pp.led_width_m / pp.chord_max_m)
+    _blade_levels(w_blade, w_pix, np.exp(S1), float(i_dark), pp.blade_intensity, True, share, pp.led_intensity,
+                  w_eff, xb, xo)
+    frac = np.minimum(1.0, w_blade / w_pix)
+    i_bg = np.maximum(np.exp(S1) - i_dark, 0.0)
+    assert np.array_equal(w_eff, np.maximum(w_blade, w_pix))
+    assert np.array_equal(xb, frac * pp.blade_intensity + (1 - frac) * i_bg + i_dark)
+    f_led = frac * share
+    assert np.array_equal(xo, f_led * pp.led_intensity + (frac - f_led) * pp.blade_intensity + (1 - frac) * i_bg
+                          + i_dark)
+    f = rng.uniform(0.0, 1.0, m)
+    out = np.empty(m)
+    _blend_arg(np.exp(S1), f, 0.04, 0.002, out)
+    assert np.array_equal(out, (1 - f) * np.maximum(np.exp(S1) - 0.002, 0.0) + f * 0.04 + 0.002)
