@@ -660,6 +660,18 @@ def fill_prev(idx, valid, wid_prev, K0, K1, w, out):
             out[p] = K0[p] + (K1[p] - K0[p]) * w
 
 
+@njit(cache=True)
+def fill_window(idx, K0, K1, w, out, valid, wid, K0a, K1a, wa, out_a):
+    """:func:`fill_sky` (``out`` at ``w``) and :func:`fill_prev` (``out_a`` at ``wa`` where ``valid`` is not
+    ``wid - 1``) in one pass, then ``valid[idx] = wid``."""
+    for q in range(idx.shape[0]):
+        p = idx[q]
+        out[p] = K0[p] + (K1[p] - K0[p]) * w
+        if valid[p] != wid - 1:
+            out_a[p] = K0a[p] + (K1a[p] - K0a[p]) * wa
+        valid[p] = wid
+
+
 _DEBRUIJN64 = np.uint64(0x03F79D71B4CB0A89)
 _DEBRUIJN_IDX = np.zeros(64, np.int64)
 for _i in range(64):

@@ -38,7 +38,7 @@ from ..messages import VelocityCommand
 from .propellers import PropellerParams, Rotor, disc_bboxes, disc_rim_points, rotor_overrides
 from .scenarios import Scenario, ScriptedPilot, get_scenario, list_scenarios  # noqa: F401  (re-export)
 from .scene import DiscOccluder, Lighting, Sky, composite, render_silhouette, silhouette_points, uav_parts
-from .sensor_model import EventSensor, SensorParams, fill_prev, fill_sky
+from .sensor_model import EventSensor, SensorParams, fill_window
 
 T0_US = 1_700_000_000_000_000
 """Simulation clock origin (an epoch-like stamp, like a real bag)."""
@@ -428,10 +428,10 @@ class Simulator:
             self._valid[:] = wid
         else:
             k, K0, K1, T0k, T1k = sky_key
-            fill_sky(scan, K0, K1, (b - T0k) / (T1k - T0k), S1)
             ka, K0a, K1a, T0a, T1a = self.sky.key(a)
-            fill_prev(scan, self._valid, wid - 1, K0a, K1a, (a - T0a) / (T1a - T0a), S0)
-            self._valid[scan] = wid
+            # sky at b for the scanned pixels, and at a for those not computed in the previous window
+            fill_window(scan, K0, K1, (b - T0k) / (T1k - T0k), S1, self._valid, wid, K0a, K1a,
+                        (a - T0a) / (T1a - T0a), S0)
         masks = []  # (depth, flat bool mask) of everything composited so far
         for patch, intensity, depth in layers:
             occ_idx = composite(S1, W, patch, intensity, L.dark)
