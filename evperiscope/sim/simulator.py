@@ -325,8 +325,8 @@ class Simulator:
         quad = self.quad
         ang0, rpm0 = quad.rotor_angle_rad, quad.rotor_rpm
         T_world_cam0 = self._T_world_cam(t_s)
-        v_ugv = (self._T_world_cam(t_s + 0.1)[:3, 3] - T_world_cam0[:3, 3]) / 0.1
         if cmd is None:
+            v_ugv = (self._T_world_cam(t_s + 0.1)[:3, 3] - T_world_cam0[:3, 3]) / 0.1
             cmd = self.pilot.command(t0, t_s, quad, T_world_cam0[:3, 3], v_ugv)
         wind = self.wind.sample(t_s + self._flight_t0_s, quad.p_world) if self.wind is not None else None
         quad.step(self.window_us * 1e-6, cmd, wind)
