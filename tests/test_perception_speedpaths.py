@@ -240,3 +240,26 @@ def test_compiled_ekf_step_equals_filterpy():
         np.testing.assert_allclose(fast.x, ref.x, rtol=0, atol=1e-9)
         np.testing.assert_allclose(fast.P, ref.P, rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(fast.T_cam_body(), ref.T_cam_body(), rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("inline", [False, True])
+def test_bench_pipeline_reports_target_ratio_and_meets_columns(inline):
+    """``bench pipeline`` (tiny run): ours and the baseline timed on the same windows, the target, both
+    "meets" columns and the ratio; stored windows (default) or generated just before timing (--inline)."""
+    import argparse
+
+    from evperiscope.bench import pipeline as bp
+
+    ap = argparse.ArgumentParser()
+    bp.add_arguments(ap)
+    args = ap.parse_args(["--rates", "1", "--windows", "12"] + (["--inline"] if inline else []))
+    rep = bp.run(args)
+    ratio = next(t for t in rep.tables if t.title.startswith("speed-up"))
+    row = dict(zip(ratio.columns, ratio.rows[0]))
+    assert row["target ms"] == "median <= 0.4"
+    assert row["meets (wall)"] in ("yes", "NO") and row["meets (cpu)"] in ("yes", "NO")
+    assert row["ratio"] == pytest.approx(row["baseline ms"] / row["ours ms"], rel=0.02)
+    d = rep.data["1"]
+    assert d["windows"] == 12 and set(d["baseline"]) == set(d["ours"])
+    assert d["events_per_window"] == pytest.approx(5000, rel=0.05)
+    assert ("--inline: each window generated just before" in rep.notes[0]) == inline

@@ -220,6 +220,11 @@ def add_arguments(parser) -> None:
                         help="event rates in Mev/s (default 0.2 1 5 20 100)")
     parser.add_argument("--altitude", type=float, default=1.5, help="hover altitude of the synthetic UAV (m)")
     parser.add_argument("--no-baseline", action="store_true", help="skip the straightforward baseline")
+    parser.add_argument("--inline", action="store_true",
+                        help="generate each window just before it is timed (the generator's numpy work then "
+                             "evicts the pipeline's state from the caches between windows, like a reader "
+                             "decoding on the same core); default: each rate's timed windows are generated "
+                             "first and stepped in turns of %d windows by ours and the baseline" % BLOCK)
 
 
 NOISE_FRACTION = 0.05
@@ -324,7 +329,7 @@ def run(args):
     for rate in args.rates:
         n = max(20, args.windows // 3) if rate >= 50 else args.windows
         ours, theirs, valid, ev_per_win = _time_rate(rate, n, args.altitude, not args.no_baseline,
-                                                        inline=getattr(args, "inline", False))
+                                                        inline=args.inline)
 
         def fmt(d):
             return [f"{np.median(d[k]):.3f} / {np.percentile(d[k], 95):.3f}" for k in STAGES]
@@ -363,7 +368,7 @@ def run(args):
         entry["ratio"] = r
         data[f"{rate:g}"] = entry
     rep.data = data
-    inline = getattr(args, "inline", False)
+    inline = args.inline
     rep.notes.append("synthetic hover at %.1f m: 4 two-blade propellers (own speeds) plus uniform noise "
                      "(5 %% of the rate, at most 0.5 Mev/s), raw fisheye pixels; the first 40 windows are "
                      "warm-up; %s" % (args.altitude, (
