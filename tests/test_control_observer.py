@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from types import SimpleNamespace
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from evperiscope.config import ControlConfig
 from evperiscope.control.controller import DisturbanceObserver, VelocityController, with_gains, within_limits
+from evperiscope.control.mission import Mission, VehicleState
 
 T0 = 1_700_000_000_000_000
 W = 5000
@@ -74,3 +78,25 @@ def test_observer_off_by_default_and_reset_with_the_controller():
     assert g.last_observer_state is not None and np.all(np.isfinite(g.last_observer_state))
     g.reset()
     assert g.last_observer_state is None and g.observer.x is None
+
+
+@settings(max_examples=100, deadline=None, derandomize=True)
+@given(st.lists(st.tuples(
+    st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-5, 5)),
+    st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(0, 6)),
+    st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-7, 7)),
+    st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-3, 3)),
+    st.booleans(), st.integers(0, 30_000)), min_size=1, max_size=150))
+def test_gust_preset_with_feedforward_never_nan_never_out_of_limits_and_hovers_on_loss(seq):
+    cfg = with_gains(ControlConfig(), "gust")
+    m = Mission(cfg, land_after_s=0.2, acquire_confirm_s=0.0)
+    t = T0
+    for x, z, yaw, v_ff, valid, dt in seq:
+        t += dt
+        s = np.array([x, -x, z, 0, 0, yaw, 0, 0, 0, 0, 0, 0], dtype=float)
+        r = SimpleNamespace(t1_us=t, pose_valid=valid, stable=True, state=s, track_state="tracking",
+                            T_cam_body=None)
+        cmd = m.step(r, t, VehicleState("hold", True, 1.5), feedforward_cam=((v_ff, 0.1, 0.0), v_ff))
+        assert within_limits(cmd, cfg)
+        if not valid or not np.all(np.isfinite(s[:6])):
+            assert cmd.hover and (cmd.vx_mps, cmd.vy_mps, cmd.vz_mps, cmd.yaw_rate_radps) == (0, 0, 0, 0)

@@ -141,6 +141,8 @@ def rates_from_result(result) -> tuple[np.ndarray, float] | None:
 
 
 FeedForward = tuple  # (v_cam_mps (3,), yaw_rate_radps)
+MAX_FF_MPS = 100.0
+"""A feed-forward speed (m/s) or yaw rate (rad/s) beyond this is not a measurement: ignored."""
 
 
 def feedforward_from_ugv(v_mps: float, omega_radps: float) -> tuple[np.ndarray, float]:
@@ -168,7 +170,7 @@ def _feedforward_terms(ff, p_cam: np.ndarray) -> tuple[float, float, float, floa
         from ..errors import InputError
 
         raise InputError(f"feedforward_cam velocity must have 3 components, got {v.shape[0]}")
-    if not (np.all(np.isfinite(v)) and math.isfinite(w)):
+    if not (np.all(np.isfinite(v)) and math.isfinite(w)) or np.any(np.abs(v) > MAX_FF_MPS) or abs(w) > MAX_FF_MPS:
         return None  # a broken odometry value never reaches the command: no feed-forward this window
     # omega z x p = (-w p_y, w p_x, 0)
     return float(v[0] - w * p_cam[1]), float(v[1] + w * p_cam[0]), float(v[2]), w
@@ -222,6 +224,10 @@ class DisturbanceObserver:
     """Velocity process noise density (m^2/s^3): unmodelled inner-loop behaviour."""
     Q_B = 2.0
     """Disturbance random-walk density (m^2/s^5): how fast a gust's acceleration may change."""
+    JUMP_M = 0.5
+    """A measurement this far from the prediction restarts the filter at it."""
+    MAX_V_MPS, MAX_B_MPS2 = 20.0, 20.0
+    """Bounds of the velocity and disturbance states (a quadrotor does not exceed them)."""
 
     def __init__(self, tau_s: float) -> None:
         self.tau_s = float(tau_s)
@@ -253,10 +259,16 @@ class DisturbanceObserver:
             self.x[:, 0] -= f * dt
             self.x[:, 1] += u * dt / tau
             self.P = F @ self.P @ F.T + Q
+        innov = z - self.x[:, 0]
+        if not np.all(np.abs(innov) < self.JUMP_M):
+            self.reset()  # the estimate jumped (a new track, a re-ordering): start again from it
+            return self.update(p_xy, t_s, u_xy, f_xy)
         S = self.P[:, 0, 0] + self.SIGMA_M ** 2
         K = self.P[:, :, 0] / S[:, None]  # (2, 3)
-        self.x = self.x + K * (z - self.x[:, 0])[:, None]
+        self.x = self.x + K * innov[:, None]
         self.P = self.P - K[:, :, None] * self.P[:, 0, :][:, None, :]
+        self.x[:, 1] = np.clip(self.x[:, 1], -self.MAX_V_MPS, self.MAX_V_MPS)
+        self.x[:, 2] = np.clip(self.x[:, 2], -self.MAX_B_MPS2, self.MAX_B_MPS2)
         if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):
             self.reset()
             return self.update(p_xy, t_s, u_xy, f_xy)
