@@ -21,10 +21,11 @@ Per pixel the hot path keeps 4 bytes, the float32 accumulator: a pixel is live
 (S > floor) when its accumulator is non-zero, and during a window the sign bit
 marks the pixels already touched in it (restored before the window returns); per
 raw pixel one 8-byte record (rectified index, area weight). The image's state is
-mostly out of cache when a window starts, so the cost is the cache lines touched. The sums are recomputed exactly at every
-renormalization of the accumulator (every ``RENORM_TAUS`` tau), which bounds
-float drift. Per window the cost is O(events + pixels dying + pixels above the
-threshold).
+mostly out of cache when a window starts, so the cost is the cache lines touched.
+
+The sums are recomputed exactly at every renormalization of the accumulator
+(every ``RENORM_TAUS`` tau), which bounds float drift. Per window the cost is
+O(events + pixels dying + pixels above the threshold).
 """
 
 from __future__ import annotations
@@ -44,7 +45,6 @@ CHUNK = 64
 RAW_SUM_EVENTS_PER_PIXEL = 1
 """Windows with at least this many events per live pixel take :func:`_scatter_raw` (time weights summed
 per raw pixel first); sparser windows the direct :func:`_scatter`. Both give S to float rounding."""
-
 
 
 @njit(cache=True, nogil=True)
