@@ -157,3 +157,31 @@ def test_filterpy_update_is_joseph_form():
 
     src = inspect.getsource(ExtendedKalmanFilter.update)
     assert "I_KH" in src and "dot(self.K, R).dot(self.K.T)" in src
+
+
+def test_first_pose_plausibility_of_the_discs_and_the_reprojection():
+    from evperiscope.estimation.pnp import rims_match_pose
+
+    T = T_from_pose(0.05, -0.02, 1.2, 0.02, -0.03, 0.5)
+    uv = _project(T)
+    T_est, why = first_pose(uv, B, K, 20.0, 0.0, 5.0)
+    assert T_est is not None, why
+    size = (CAM.width, CAM.height)
+    r_true = K[0, 0] * GEO.prop_radius_m / transform_points(T, B)[:, 2]
+    assert rims_match_pose(T_est, r_true * 1.1, B, K, GEO.prop_radius_m, image_size=size)[0]
+    # one disc split by k-means into four blobs: a small, far frame whose discs would be a fraction of the rims
+    ok, why = rims_match_pose(T_est, r_true * 3.0, B, K, GEO.prop_radius_m, image_size=size)
+    assert not ok and "not a quadrotor" in why
+    # a failed rim fit (nan) on one propeller leaves the verdict to the other three
+    r = r_true * 1.05
+    r[2] = np.nan
+    assert rims_match_pose(T_est, r, B, K, GEO.prop_radius_m)[0]
+    # the same frame at the image's edge: a propeller mostly outside, no first pose yet
+    T_edge = T_from_pose(1.35, 0.0, 1.2, 0.0, 0.0, 0.5)
+    ok, why = rims_match_pose(T_edge, r_true, B, K, GEO.prop_radius_m, image_size=size)
+    assert not ok and "outside" in why
+    # four points that no view of the frame explains (one far off) reproject badly: rejected
+    bad = uv.copy()
+    bad[3] += [25.0, -18.0]
+    T_bad, why = first_pose(bad, B, K, 20.0, 0.0, 5.0)
+    assert T_bad is None and ("reprojection" in why or "rejected" in why), why
