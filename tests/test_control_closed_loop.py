@@ -19,6 +19,9 @@ class Collect(Observer):
         self.states: set[str] = set()
         self.commands = []
         self.started = False
+        self.events_after_land: list[int] = []
+        self.events_before_land: list[int] = []
+        self._landed = False
 
     def on_start(self, info) -> None:
         self.started = info.closed_loop
@@ -31,6 +34,9 @@ class Collect(Observer):
         self.states.add(frame.mission_state)
         assert frame.truth_T_cam_body is not None and frame.command is not None
         self.commands.append(frame.command)
+        (self.events_after_land if self._landed else self.events_before_land).append(len(frame.window.events))
+        if frame.command.action.value == "land":
+            self._landed = True  # the LAND command goes out with this window's command
 
 
 @pytest.mark.timeout(240)
@@ -41,13 +47,17 @@ def test_closed_loop_over_loopback_mavlink_takes_off_tracks_and_lands(tmp_path):
     obs = Collect()
     log = tmp_path / "cmd.mcap"
     s = fly("hover-1m", seed=1, duration_s=12.0, land_after_s=0.5, observers=[obs], config=cfg, mavlink=True,
-            mcap_log=str(log), sim_kwargs=dict(camera=default_camera().with_size(320, 240), wind_mps=0.0))
+            mcap_log=str(log), sim_kwargs=dict(camera=default_camera().with_size(320, 240), wind_mps=0.0),
+            render_after_land=False)
     path = [(src, dst) for _, src, dst, _ in s["transitions"]]
     assert path == [("idle", "takeoff"), ("takeoff", "acquiring"), ("acquiring", "tracking"),
                     ("tracking", "landing"), ("landing", "landed")]
     assert s["final_state"] == "landed"
     assert s["landing"]["touchdown"] and s["landing"]["touchdown_error_m"] < 0.05
     assert s["n_nan_commands"] == 0 and s["n_out_of_limit_commands"] == 0
+    # render_after_land=False: events up to the land command, none after it (PX4 lands on its own)
+    assert sum(obs.events_before_land) > 0 and len(obs.events_after_land) > 10
+    assert sum(obs.events_after_land) == 0
     # every action went over MAVLink and was acknowledged
     assert s["mavlink"] and not s["mavlink_failed"]
     for name in ("arm", "takeoff", "offboard", "land"):

@@ -7,7 +7,8 @@ Protocol (issue 5):
    has passed, ``--duration`` seconds (default 60) of tracking are scored:
    RMSE of the true ``T_cam_body`` position against the target
    (0, 0, 1.5 m) and of its yaw against the target yaw, one row per gain
-   preset (``field`` = the original gains, ``wind`` = tuned) and mean wind
+   preset (``field`` = the original gains, ``wind`` = tuned, ``gust`` = with
+   the disturbance observer) and mean wind
    speed (default 4.5, 5.6 and 6.7 m/s = 10, 12.5 and 15 mph), beside the
    paper's 0.125 m / 0.916 deg (and the targets 0.06 m / 0.5 deg).
 2. **Landing**: ``--runs`` (default 100) seeds of the ``takeoff-land``
@@ -22,7 +23,7 @@ Protocol (issue 5):
 3. Over every run: commands that were NaN or outside the limits (target 0)
    and the worst hover latency after a track loss (target <= 1 window).
 
-``--quick`` runs 10 landings and 20 s of tracking at one wind speed.
+``--quick`` runs 10 landings and 20 s of tracking at 5.6 m/s with the gust gains.
 
 Running it (each landing run costs ~25-60 s of wall time here, a tracking run
 ~1-3 min): ``--jobs N`` flies runs in N worker processes; ``--results
@@ -67,15 +68,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, metavar="N", help="first seed (default 0)")
     p.add_argument("--scenario", default="wind", help="tracking scenario (default wind)")
     p.add_argument("--landing-scenario", default="takeoff-land", help="landing scenario (default takeoff-land)")
-    p.add_argument("--gains", default="field,wind", metavar="PRESET,...",
-                   help="gain presets of the tracking runs (default field,wind; see control.controller.GAIN_PRESETS)")
+    p.add_argument("--gains", default="field,wind,gust", metavar="PRESET,...",
+                   help="gain presets of the tracking runs (default field,wind,gust; see "
+                        "control.controller.GAIN_PRESETS)")
     p.add_argument("--landing-gains", default="wind", metavar="PRESET", help="gain preset of the landing runs")
     p.add_argument("--landing-wind", type=float, default=None, metavar="MPS",
                    help="mean wind of the landing runs (default: the landing scenario's own, 1.5 m/s with turbulence)")
     p.add_argument("--part", choices=["all", "tracking", "landing"], default="all",
                    help="run only the tracking or only the landing part (default all)")
     p.add_argument("--quick", action="store_true",
-                   help="10 landing runs, 20 s of tracking at 5.6 m/s with the wind gains")
+                   help="10 landing runs, 20 s of tracking at 5.6 m/s with the gust gains")
     p.add_argument("--mavlink", action="store_true", help="fly every run over MAVLink on loopback")
     p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
     p.add_argument("--results", default=None, metavar="FILE.jsonl",
@@ -216,7 +218,7 @@ def run(args) -> Report:
         winds = [5.6] if args.quick else [float(w) for w in str(args.winds).split(",") if w.strip()]
     except ValueError:
         raise InputError(f"--winds must be comma-separated numbers, got {args.winds!r}") from None
-    gains = ["wind"] if args.quick else [g.strip() for g in str(args.gains).split(",") if g.strip()]
+    gains = ["gust"] if args.quick else [g.strip() for g in str(args.gains).split(",") if g.strip()]
     for g in gains + [args.landing_gains]:
         if g not in GAIN_PRESETS:
             raise InputError(f"unknown gain preset {g!r}; choose from {', '.join(GAIN_PRESETS)}")
