@@ -314,6 +314,8 @@ def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "est
             "cpu_s": time.process_time() - cpu0, "realtime_factor": summary.get("realtime_factor"),
             "valid_pose_fraction": summary.get("valid_pose_fraction"), "track_losses": summary.get("track_losses"),
             "final_state": summary.get("final_state"), "n_nan_commands": summary.get("n_nan_commands"),
+            "transitions": [[(t - drv.t0_us) * 1e-6 if drv.t0_us else None, a, b, why]
+                            for t, a, b, why in summary.get("transitions", [])],
             "fly_tracking": summary.get("tracking")}
 
 
