@@ -21,7 +21,8 @@ Per pixel the hot path keeps 4 bytes, the float32 accumulator: a pixel is live
 (S > floor) when its accumulator is non-zero, and during a window the sign bit
 marks the pixels already touched in it (restored before the window returns); per
 raw pixel one 8-byte record (rectified index, area weight). The image's state is
-mostly out of cache when a window starts, so the cost is the cache lines touched.
+mostly out of cache when a window starts, so the cost is the cache lines touched;
+the direct scatter prefetches the record and the accumulator of events ahead.
 
 The sums are recomputed exactly at every renormalization of the accumulator
 (every ``RENORM_TAUS`` tau), which bounds float drift. Per window the cost is
@@ -33,7 +34,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from ..events import EVENT_DTYPE
 from .decay import RENORM_TAUS, DecaySnapshot
@@ -45,6 +48,33 @@ CHUNK = 64
 RAW_SUM_EVENTS_PER_PIXEL = 1
 """Windows with at least this many events per live pixel take :func:`_scatter_raw` (time weights summed
 per raw pixel first); sparser windows the direct :func:`_scatter`. Both give S to float rounding."""
+
+
+@intrinsic
+def _prefetch(typingctx, arr, idx):
+    """``llvm.prefetch`` of ``arr[idx]`` (a hint: no effect on results; 1-d arrays)."""
+    sig = types.void(arr, idx)
+
+    def codegen(context, builder, signature, args):
+        from llvmlite import ir
+
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        # write intent, high temporal locality, data cache
+        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 1), ir.Constant(i32, 3), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+PREFETCH_RECORD = 24
+PREFETCH_ACC = 8
+"""Direct scatter: events ahead whose raw-pixel record / accumulator are prefetched. The isolated pixels
+(sensor noise, sparse rims) miss the caches; the out-of-order window alone overlaps too few of them."""
 
 
 @njit(cache=True, nogil=True)
@@ -74,7 +104,23 @@ def _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height
     """
     nl = lut.shape[0]
     nc = 0
-    for i in range(ev.shape[0]):
+    n = ev.shape[0]
+    npx = width * height
+    lkf = lki.reshape(-1)
+    for i in range(n):
+        if use_tab:  # prefetch the record, then (once it has arrived) the accumulator, of events ahead
+            i1 = i + PREFETCH_RECORD
+            if i1 < n:
+                r1 = np.int64(ev[i1].y) * width + np.int64(ev[i1].x)
+                if r1 < npx:
+                    _prefetch(lkf, 2 * r1)
+            i2 = i + PREFETCH_ACC
+            if i2 < n:
+                r2 = np.int64(ev[i2].y) * width + np.int64(ev[i2].x)
+                if r2 < npx:
+                    j2 = lki[r2, 0]
+                    if j2 >= 0:
+                        _prefetch(acc, j2)
         xi = np.int64(ev[i].x)
         yi = np.int64(ev[i].y)
         if xi >= width or yi >= height:
