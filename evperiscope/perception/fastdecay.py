@@ -22,7 +22,7 @@ Per pixel the hot path keeps 4 bytes, the float32 accumulator: a pixel is live
 marks the pixels already touched in it (restored before the window returns); per
 raw pixel one 8-byte record (rectified index, area weight). The image's state is
 mostly out of cache when a window starts, so the cost is the cache lines touched;
-the direct scatter prefetches the record and the accumulator of events ahead.
+the scatters prefetch the record and the accumulator of events ahead.
 
 The sums are recomputed exactly at every renormalization of the accumulator
 (every ``RENORM_TAUS`` tau), which bounds float drift. Per window the cost is
@@ -73,8 +73,9 @@ def _prefetch(typingctx, arr, idx):
 
 PREFETCH_RECORD = 24
 PREFETCH_ACC = 8
-"""Direct scatter: events ahead whose raw-pixel record / accumulator are prefetched. The isolated pixels
-(sensor noise, sparse rims) miss the caches; the out-of-order window alone overlaps too few of them."""
+"""Events (raw pixels) ahead whose raw-pixel record / accumulator are prefetched in the scatters. The
+isolated pixels (sensor noise, sparse rims) miss the caches; the out-of-order window alone overlaps too
+few of them."""
 
 
 @njit(cache=True, nogil=True)
@@ -155,7 +156,14 @@ def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_t
     """
     nl = lut.shape[0]
     nr = 0
-    for i in range(ev.shape[0]):
+    n = ev.shape[0]
+    npx = width * height
+    for i in range(n):
+        i1 = i + PREFETCH_RECORD
+        if i1 < n:  # prefetch the raw-pixel sums of events ahead
+            r1 = np.int64(ev[i1].y) * width + np.int64(ev[i1].x)
+            if r1 < npx:
+                _prefetch(racc, r1)
         xi = np.int64(ev[i].x)
         yi = np.int64(ev[i].y)
         if xi >= width or yi >= height:
@@ -168,7 +176,17 @@ def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_t
         nr += np.int64(a == 0.0)
         racc[r] = a + lut[d]
     nc = 0
+    lkf = lki.reshape(-1)
     for q in range(nr):
+        if use_tab:  # as in the direct scatter, over the raw pixels hit
+            q1 = q + PREFETCH_RECORD
+            if q1 < nr:
+                _prefetch(lkf, 2 * np.int64(rlist[q1]))
+            q2 = q + PREFETCH_ACC
+            if q2 < nr:
+                j2 = lki[rlist[q2], 0]
+                if j2 >= 0:
+                    _prefetch(acc, j2)
         r = rlist[q]
         tw = racc[r]
         racc[r] = 0.0
