@@ -141,9 +141,10 @@ def _first_pose_one(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie
     return (T1 if tilt(T1) <= tilt(T2) else T2), "PnP (IPPE, tie settled by the more level solution)"
 
 
-RIM_RATIO_RANGE = (0.7, 1.5)
-"""First pose: the median rim radius over the propellers' radius projected with that pose must lie here
-(measured 0.96-1.23 on the simulated hovers from 0.5 to 6 m, default and unseen setups)."""
+RIM_RATIO_RANGE = (0.75, 1.4)
+"""First pose: each fitted rim radius over that propeller's disc radius projected with that pose must lie
+here (measured 0.96-1.23 on the simulated hovers from 0.5 to 6 m, default and unseen setups; a disc cut
+by the image's edge measured inward gives a squeezed, tilted pose whose far discs are 0.6x the rims)."""
 
 
 IN_VIEW_MARGIN = 0.5
@@ -174,10 +175,14 @@ def rims_match_pose(T: np.ndarray, rim_radii_px: np.ndarray, obj_pts: np.ndarray
     if ok.sum() < 3 or not prop_radius_m > 0:
         return True, "rims not checked"
     expected = 0.5 * (K[0, 0] + K[1, 1]) * prop_radius_m / P[ok, 2]
-    ratio = float(np.median(r[ok] / expected))
-    if ratio_range[0] <= ratio <= ratio_range[1]:
-        return True, f"rims {ratio:.2f}x the discs of that pose"
-    return False, f"rims are {ratio:.1f}x the propeller discs at {float(np.median(P[:, 2])):.2f} m: not a quadrotor"
+    ratios = r[ok] / expected
+    ratio = float(np.median(ratios))
+    if not (ratio_range[0] <= ratio <= ratio_range[1]):
+        return False, f"rims are {ratio:.1f}x the propeller discs at {float(np.median(P[:, 2])):.2f} m: not a quadrotor"
+    worst = float(ratios[np.argmax(np.abs(np.log(ratios)))])
+    if not (ratio_range[0] <= worst <= ratio_range[1]):
+        return False, f"a rim is {worst:.2f}x its propeller's disc in that pose: first pose postponed"
+    return True, f"rims {ratio:.2f}x the discs of that pose"
 
 
 def iterative_pose(img_pts: np.ndarray, obj_pts: np.ndarray, K: np.ndarray) -> np.ndarray | None:
