@@ -172,6 +172,11 @@ def test_first_pose_plausibility_of_the_discs_and_the_reprojection():
     # one disc split by k-means into four blobs: a small, far frame whose discs would be a fraction of the rims
     ok, why = rims_match_pose(T_est, r_true * 3.0, B, K, GEO.prop_radius_m, image_size=size)
     assert not ok and "not a quadrotor" in why
+    # one rim far smaller than its disc in that pose (a disc cut by the image's edge, fitted inward)
+    r = r_true * 1.05
+    r[1] *= 0.6
+    ok, why = rims_match_pose(T_est, r, B, K, GEO.prop_radius_m, image_size=size)
+    assert not ok and "0.6" in why, why
     # a failed rim fit (nan) on one propeller leaves the verdict to the other three
     r = r_true * 1.05
     r[2] = np.nan

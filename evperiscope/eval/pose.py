@@ -19,7 +19,9 @@ other one or lost in between; target <= 1 s), ``blackout`` (from the end of the
 1 s total occlusion to the first valid pose within 0.1 m and 10 deg; target
 <= 0.5 s), ``acquisition`` (``--acq-seeds`` runs of the ``takeoff-land`` flight
 into view: yaw error of the first valid pose and the windows whose yaw is more
-than 90 deg off; target 0), and NaN in any output (target none).
+than 90 deg off; target 0), ``pad`` (``--pad-seeds`` take-offs from the docking
+pad over the camera, scripted: the first discs fill the image; same measures),
+and NaN in any output (target none).
 """
 
 from __future__ import annotations
@@ -57,6 +59,9 @@ def add_arguments(parser) -> None:
                              "acquisition errors, NaN (default and unseen setups)")
     parser.add_argument("--acq-seeds", type=int, default=3,
                         help="--robustness: takeoff-land acquisitions per setup (default 3)")
+    parser.add_argument("--pad-seeds", type=int, default=3,
+                        help="--robustness: take-offs from the docking pad over the camera per setup (seeds from "
+                             "1000; default 3)")
 
 
 def unseen_setup():
@@ -148,11 +153,17 @@ def run_robustness_case(case: str, cfg, camera=None, geometry=None, overrides: d
     from ..pipeline import Pipeline
     from ..sim.simulator import Simulator
 
-    scen = {"intruder": "intruder", "blackout": "blackout", "acquisition": "takeoff-land"}[case]
-    dur = duration_s if duration_s is not None else {"intruder": 8.0, "blackout": 6.0, "acquisition": 12.0}[case]
+    scen = {"intruder": "intruder", "blackout": "blackout", "acquisition": "takeoff-land", "pad": "takeoff-land"}[case]
+    dur = duration_s if duration_s is not None else {"intruder": 8.0, "blackout": 6.0, "acquisition": 12.0,
+                                                     "pad": 8.0}[case]
     # takeoff-land's flight plan is laid out over its own 40 s: run that, stop after ``dur``
-    sim = Simulator.from_scenario(scen, seed=seed, duration_s=None if case == "acquisition" else dur,
+    long = case in ("acquisition", "pad")
+    sim = Simulator.from_scenario(scen, seed=seed, duration_s=None if long else dur,
                                   camera=camera, geometry=geometry, **(overrides or {}))
+    if case == "pad":
+        from ..control.closed_loop import place_on_pad
+
+        place_on_pad(sim)  # take off from the docking pad over the camera: the first discs are huge
     stop_us = sim.t_start_us + int(round(dur * 1e6))
     if geometry is not None:
         cfg = cfg.replace(geometry={k: getattr(geometry, k) for k in (
@@ -215,12 +226,14 @@ def run_robustness(args, cfg):
         ok = r["reacquired_s"] is not None and r["reacquired_s"] <= 0.5
         rows.append((r, "blackout", s0, "reacquired after the 1 s occlusion (s)",
                      math.nan if r["reacquired_s"] is None else r["reacquired_s"], "<= 0.5", ok))
-        for j in range(max(0, int(args.acq_seeds))):
-            r = run_robustness_case("acquisition", cfg, cam, geo, ov, s0 + j)
-            fy = math.nan if r["first_yaw_err_deg"] is None else r["first_yaw_err_deg"]
-            rows.append((r, "acquisition", s0 + j, "first pose yaw error (deg) / windows > 90 deg off",
-                         f"{fy:.1f} / {r['flipped_windows']}", "< 90 / 0",
-                         r["first_yaw_err_deg"] is not None and fy < 90 and r["flipped_windows"] == 0))
+        for case, seeds in (("acquisition", range(max(0, int(args.acq_seeds)))),
+                            ("pad", range(1000, 1000 + max(0, int(args.pad_seeds))))):
+            for j in seeds:
+                r = run_robustness_case(case, cfg, cam, geo, ov, s0 + j)
+                fy = math.nan if r["first_yaw_err_deg"] is None else r["first_yaw_err_deg"]
+                rows.append((r, case, s0 + j, "first pose yaw error (deg) / windows > 90 deg off",
+                             f"{fy:.1f} / {r['flipped_windows']}", "< 90 / 0",
+                             r["first_yaw_err_deg"] is not None and fy < 90 and r["flipped_windows"] == 0))
         for r, check, seed, what, val, target, ok in rows:
             tab.add(name, check, seed, what, val, target, "yes" if ok else "NO")
             all_ok &= bool(ok)
