@@ -107,6 +107,9 @@ class ControlConfig:
                          "the estimated disturbance acceleration)", 0.0, 2.0)
     vel_loop_tau_s: float = _f(0.55, "s", "time constant of the vehicle's velocity loop (PX4), model of the "
                                "disturbance observer", 0.05, 5.0)
+    dob_yaw_gain: float = _f(0.0, "-", "yaw disturbance-observer compensation (0 = off, the field PID)", 0.0, 2.0)
+    yaw_loop_tau_s: float = _f(0.3, "s", "time constant of the vehicle's yaw-rate response, model of the yaw "
+                               "disturbance observer", 0.02, 5.0)
 
 
 @dataclass(frozen=True)

@@ -38,6 +38,22 @@ def test_observer_estimates_velocity_and_a_constant_disturbance_of_a_first_order
     np.testing.assert_allclose(x[:, 0], p, atol=0.006)
 
 
+def test_yaw_observer_wraps_across_pi_and_estimates_a_torque_disturbance():
+    rng = np.random.default_rng(5)
+    obs = DisturbanceObserver(0.3, n_axes=1, angular=True, sigma=0.012, q_v=0.5, q_b=20.0)
+    yaw, r, b = 3.0, 0.0, 0.4  # starts near +pi, the disturbance turns it through the wrap
+    dt = W * 1e-6
+    b_est = []
+    for k in range(800):  # 4 s
+        r += ((0.0 - r) / 0.3 + b) * dt
+        yaw = math.remainder(yaw + r * dt, 2 * math.pi)
+        x = obs.update([yaw + rng.normal(0, 0.01)], (k + 1) * dt, [0.0])
+        b_est.append(x[0, 2])
+    assert abs(x[0, 1] - r) < 0.05  # no restart at the wrap: the rate estimate is continuous
+    assert abs(np.mean(b_est[-200:]) - b) < 0.1
+    assert obs.x is not None and abs(math.remainder(x[0, 0] - yaw, 2 * math.pi)) < 0.02
+
+
 def _gusty_loop(cfg: ControlConfig, seconds: float = 20.0, seed: int = 0) -> float:
     """A first-order velocity loop (PX4-like, tau 0.55 s) hit by gusts; truth = measurement + noise."""
     rng = np.random.default_rng(seed)

@@ -44,7 +44,9 @@ measured positions. Its velocity (which knows the commands, so it lags far
 less than a differentiated or constant-velocity estimate) feeds the planar
 PIDs' derivative, and ``- dob_gain * tau * b`` is added to the command before
 the limits: in the first-order loop that cancels the gust's acceleration
-instead of waiting for the position error it causes.
+instead of waiting for the position error it causes. The same filter over the
+yaw (``dob_yaw_gain``, ``yaw_loop_tau_s``; angles wrapped) cancels part of the
+yaw torque disturbances of gusty flight (rotor torque imbalance).
 
 A non-finite or missing pose gives a hover (all zeros, ``hover=True``) and
 leaves the PID state untouched. The output is never NaN.
@@ -66,7 +68,8 @@ GAIN_PRESETS: dict[str, dict[str, float]] = {
     "field": {},
     "wind": {"kp_xy": 4.0, "ki_xy": 2.0, "kd_xy": 1.0, "kp_z": 3.0, "ki_z": 1.0, "kd_z": 1.0},
     "gust": {"kp_xy": 6.0, "ki_xy": 2.0, "kd_xy": 1.5, "kp_z": 3.0, "ki_z": 1.0, "kd_z": 1.0,
-             "kp_yaw": 4.0, "ki_yaw": 1.0, "kd_yaw": 0.0, "dob_gain": 0.4, "max_vel_xy_mps": 0.8},
+             "kp_yaw": 4.0, "ki_yaw": 1.0, "kd_yaw": 0.0, "dob_gain": 0.4, "dob_yaw_gain": 0.5,
+             "max_vel_xy_mps": 0.8},
 }
 """Named gain sets. ``field`` = the original system's gains (the ControlConfig defaults, facts.md).
 ``wind`` = stiffer planar / vertical gains tuned for 10-15 mph gusts (kd damps the motion measured by the
@@ -211,11 +214,12 @@ def within_limits(cmd: VelocityCommand, cfg: ControlConfig, eps: float = 1e-9) -
 
 
 class DisturbanceObserver:
-    """Per planar axis (camera X, Y) Kalman filter of ``[p, v, b]`` over the vehicle's velocity loop.
+    """Per-axis Kalman filter of ``[p, v, b]`` over a first-order vehicle loop (planar X, Y; or yaw).
 
     ``p_{k+1} = p + (v - f) dt``, ``v_{k+1} = v + ((u - v) / tau + b) dt``, ``b`` a random walk; ``u`` =
-    the planar command sent after the previous update (camera axes, feed-forward included), ``f`` = the
-    feed-forward velocity (the camera frame's own motion); measurement = the estimated position.
+    the command sent after the previous update (camera axes, feed-forward included), ``f`` = the
+    feed-forward (the camera frame's own motion); measurement = the estimated position (or yaw, with
+    ``angular=True``: innovations wrapped to (-pi, pi]).
     """
 
     SIGMA_M = 0.004
@@ -229,22 +233,29 @@ class DisturbanceObserver:
     MAX_V_MPS, MAX_B_MPS2 = 20.0, 20.0
     """Bounds of the velocity and disturbance states (a quadrotor does not exceed them)."""
 
-    def __init__(self, tau_s: float) -> None:
+    def __init__(self, tau_s: float, n_axes: int = 2, sigma: float | None = None, q_v: float | None = None,
+                 q_b: float | None = None, jump: float | None = None, angular: bool = False) -> None:
         self.tau_s = float(tau_s)
+        self.n = int(n_axes)
+        self.sigma = self.SIGMA_M if sigma is None else float(sigma)
+        self.q_v = self.Q_V if q_v is None else float(q_v)
+        self.q_b = self.Q_B if q_b is None else float(q_b)
+        self.jump = self.JUMP_M if jump is None else float(jump)
+        self.angular = angular
         self.reset()
 
     def reset(self) -> None:
-        self.x: np.ndarray | None = None  # (2 axes, 3 states)
-        self.P: np.ndarray | None = None  # (2, 3, 3)
+        self.x: np.ndarray | None = None  # (n axes, 3 states)
+        self.P: np.ndarray | None = None  # (n, 3, 3)
         self._t_s: float | None = None
 
-    def update(self, p_xy, t_s: float, u_xy, f_xy=(0.0, 0.0)) -> np.ndarray:
-        """New position measurement (2,) at ``t_s`` -> state (2, 3) ``[p, v, b]`` per axis."""
-        z = np.asarray(p_xy, dtype=float)
+    def update(self, p, t_s: float, u, f=None) -> np.ndarray:
+        """New measurement (n,) at ``t_s`` -> state (n, 3) ``[p, v, b]`` per axis."""
+        z = np.asarray(p, dtype=float).reshape(self.n)
         if self.x is None or self._t_s is None:
-            self.x = np.zeros((2, 3))
+            self.x = np.zeros((self.n, 3))
             self.x[:, 0] = z
-            self.P = np.tile(np.diag([self.SIGMA_M ** 2, 0.1, 1.0]), (2, 1, 1))
+            self.P = np.tile(np.diag([self.sigma ** 2, 0.1, 1.0]), (self.n, 1, 1))
             self._t_s = t_s
             return self.x.copy()
         dt = min(max(t_s - self._t_s, 0.0), 0.1)
@@ -252,27 +263,34 @@ class DisturbanceObserver:
         if dt > 0:
             tau = self.tau_s
             F = np.array([[1.0, dt, 0.0], [0.0, 1.0 - dt / tau, dt], [0.0, 0.0, 1.0]])
-            Q = np.diag([1e-8, self.Q_V * dt, self.Q_B * dt])
-            u = np.asarray(u_xy, dtype=float)
-            f = np.asarray(f_xy, dtype=float)
+            Q = np.diag([1e-8, self.q_v * dt, self.q_b * dt])
             self.x = self.x @ F.T
-            self.x[:, 0] -= f * dt
-            self.x[:, 1] += u * dt / tau
+            if f is not None:
+                self.x[:, 0] -= np.asarray(f, dtype=float).reshape(self.n) * dt
+            self.x[:, 1] += np.asarray(u, dtype=float).reshape(self.n) * dt / tau
             self.P = F @ self.P @ F.T + Q
         innov = z - self.x[:, 0]
-        if not np.all(np.abs(innov) < self.JUMP_M):
+        if self.angular:
+            innov = np.remainder(innov + math.pi, 2.0 * math.pi) - math.pi
+        if not np.all(np.abs(innov) < self.jump):
             self.reset()  # the estimate jumped (a new track, a re-ordering): start again from it
-            return self.update(p_xy, t_s, u_xy, f_xy)
-        S = self.P[:, 0, 0] + self.SIGMA_M ** 2
-        K = self.P[:, :, 0] / S[:, None]  # (2, 3)
+            return self.update(p, t_s, u, f)
+        S = self.P[:, 0, 0] + self.sigma ** 2
+        K = self.P[:, :, 0] / S[:, None]  # (n, 3)
         self.x = self.x + K * innov[:, None]
+        if self.angular:
+            self.x[:, 0] = np.remainder(self.x[:, 0] + math.pi, 2.0 * math.pi) - math.pi
         self.P = self.P - K[:, :, None] * self.P[:, 0, :][:, None, :]
         self.x[:, 1] = np.clip(self.x[:, 1], -self.MAX_V_MPS, self.MAX_V_MPS)
         self.x[:, 2] = np.clip(self.x[:, 2], -self.MAX_B_MPS2, self.MAX_B_MPS2)
         if not (np.all(np.isfinite(self.x)) and np.all(np.isfinite(self.P))):
             self.reset()
-            return self.update(p_xy, t_s, u_xy, f_xy)
+            return self.update(p, t_s, u, f)
         return self.x.copy()
+
+
+YAW_OBSERVER = {"sigma": 0.012, "q_v": 0.5, "q_b": 20.0, "jump": 0.5}
+"""Yaw observer noise: yaw estimate ~0.7 deg, faster yaw-rate disturbances than planar ones (rad units)."""
 
 
 D_FILTER_S = 0.05
@@ -301,8 +319,11 @@ class VelocityController:
         self.last_v_cam: np.ndarray | None = None
         self.last_feedforward_cam: np.ndarray | None = None  # (vx, vy, vz, yaw rate) added, camera axes
         self.observer = DisturbanceObserver(self.cfg.vel_loop_tau_s)
+        self.yaw_observer = DisturbanceObserver(self.cfg.yaw_loop_tau_s, n_axes=1, angular=True, **YAW_OBSERVER)
         self.last_observer_state: np.ndarray | None = None  # (2, 3) [p, v, b] per planar camera axis
+        self.last_yaw_observer_state: np.ndarray | None = None  # (1, 3) [yaw, yaw rate, b]
         self._u_xy = np.zeros(2)  # planar command sent last (camera axes)
+        self._u_yaw = 0.0
 
     @property
     def target(self) -> Target:
@@ -312,6 +333,7 @@ class VelocityController:
         """New gains / limits / target; integrators carried over (bumpless)."""
         self.cfg = cfg
         self.observer.tau_s = float(cfg.vel_loop_tau_s)
+        self.yaw_observer.tau_s = float(cfg.yaw_loop_tau_s)
         xy, z, yaw = _gains(cfg)
         self.pid_x.set_gains(xy)
         self.pid_y.set_gains(xy)
@@ -324,8 +346,11 @@ class VelocityController:
         self.last_error = None
         self.last_v_cam = None
         self.observer.reset()
+        self.yaw_observer.reset()
         self.last_observer_state = None
+        self.last_yaw_observer_state = None
         self._u_xy = np.zeros(2)
+        self._u_yaw = 0.0
 
     def update(self, result, t_us: int, target: Target | None = None,
                feedforward_cam: tuple | None = None) -> VelocityCommand:
@@ -373,6 +398,12 @@ class VelocityController:
             self.last_observer_state = xo
             v = (xo[0, 1] - fx, xo[1, 1] - fy, v[2])  # relative velocity for the planar derivative
             cx, cy = -dob * self.observer.tau_s * xo[0, 2], -dob * self.observer.tau_s * xo[1, 2]
+        cw = 0.0
+        if self.cfg.dob_yaw_gain > 0:
+            xw = self.yaw_observer.update([yaw_rad], t_s, [self._u_yaw], [fw])
+            self.last_yaw_observer_state = xw
+            w = xw[0, 1] - fw
+            cw = -self.cfg.dob_yaw_gain * self.yaw_observer.tau_s * xw[0, 2]
         vx_c = self.pid_x.update(tgt.x_m, p[0], t_s, v[0])
         vy_c = self.pid_y.update(tgt.y_m, p[1], t_s, v[1])
         vz_c = self.pid_z.update(tgt.z_m, p[2], t_s, v[2])
@@ -392,9 +423,11 @@ class VelocityController:
         vz_c += fz
         if abs(vz_c) > self.cfg.max_vel_z_mps:
             self.pid_z.clamp_output(math.copysign(self.cfg.max_vel_z_mps, vz_c) - fz)
-        wz += fw
+        wz += fw + cw
         if abs(wz) > self.cfg.max_yaw_rate_radps:
-            self.pid_yaw.clamp_output(math.copysign(self.cfg.max_yaw_rate_radps, wz) - fw)
+            self.pid_yaw.clamp_output(math.copysign(self.cfg.max_yaw_rate_radps, wz) - fw - cw)
+            wz = math.copysign(self.cfg.max_yaw_rate_radps, wz)
+        self._u_yaw = wz
         self.last_v_cam = np.array([vx_c, vy_c, vz_c])
         vb = cam_to_body(self.last_v_cam, yaw_rad)
         vx, vy, vz, wz = limit_command(vb[0], vb[1], vb[2], wz, self.cfg)
