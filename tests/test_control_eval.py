@@ -58,3 +58,16 @@ def test_resume_needs_a_results_file_and_a_corrupt_line_is_an_input_error(tmp_pa
         ev.run(_args(tmp_path, part="landing", runs=1, resume=True))
     with pytest.raises(InputError):
         ev.run(_args(tmp_path, part="landing", runs=1, jobs=0))
+
+
+def test_report_only_flies_nothing_and_counts_the_missing_runs(tmp_path):
+    path = tmp_path / "runs.jsonl"
+    path.write_text("\n".join(json.dumps(r) for r in [_landing(1000, 0.02), _landing(1002, 0.09)]) + "\n",
+                    encoding="utf-8")
+    rep = ev.run(_args(tmp_path, part="landing", runs=4, report_only=True))
+    land = rep.data["landing"]
+    assert land["runs"] == 4 and land["flown"] == 2 and land["success"] == 1
+    assert math.isclose(land["success_rate"], 0.5)
+    assert rep.tables[0].title.startswith("2 of 4 seeded")
+    assert rep.tables[0].rows[0][-1] == "no"  # the target is never met with runs missing
+    assert "0 landing runs" not in rep.notes[0] and "2 taken from --results" in rep.notes[0]

@@ -84,6 +84,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="append one JSON line per finished run to FILE (for --resume / merging)")
     p.add_argument("--resume", action="store_true",
                    help="skip the runs already in --results (same protocol and seed) and report over all")
+    p.add_argument("--report-only", action="store_true",
+                   help="with --resume: fly nothing, report over the runs in --results (missing runs listed)")
     p.add_argument("--skip-takeoff-render", action="store_true",
                    help="landing runs: no events while PX4 climbs on its own (faster; acquisition from cold)")
 
@@ -230,8 +232,10 @@ def run(args) -> Report:
         raise InputError(f"--jobs must be >= 1, got {n_jobs}")
     results_path = getattr(args, "results", None)
     resume = bool(getattr(args, "resume", False))
-    if resume and not results_path:
-        raise InputError("--resume needs --results FILE.jsonl")
+    report_only = bool(getattr(args, "report_only", False))
+    if (resume or report_only) and not results_path:
+        raise InputError("--resume / --report-only need --results FILE.jsonl")
+    resume = resume or report_only
     skip_takeoff = bool(getattr(args, "skip_takeoff_render", False))
 
     jobs: list[dict] = []
@@ -254,7 +258,7 @@ def run(args) -> Report:
         for rec in _load_results(results_path):
             if "error" not in rec and _key(rec) in wanted:
                 have[_key(rec)] = rec  # the last record of a run wins
-    todo = [j for j in jobs if _key(j) not in have]
+    todo = [] if report_only else [j for j in jobs if _key(j) not in have]
     if resume:
         print(f"eval control: {len(have)} of {len(jobs)} runs taken from {results_path}, {len(todo)} to fly",
               file=sys.stderr, flush=True)
@@ -312,7 +316,7 @@ def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_r
         n_ok = int(np.sum(fin < CAPTURE_M))
         wall_runs = np.array([r["wall_s"] for r in flown], dtype=float)
         land = {"runs": runs, "flown": len(flown), "success": n_ok,
-                "success_rate": (n_ok / runs) if runs else float("nan"),
+                "success_rate": (n_ok / len(flown)) if flown else float("nan"),
                 "touchdowns": int(fin.size),
                 "median_error_m": float(np.median(fin)) if fin.size else float("nan"),
                 "p90_error_m": float(np.percentile(fin, 90)) if fin.size else float("nan"),
@@ -322,12 +326,13 @@ def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_r
                 "median_wall_s_per_run": float(np.median(wall_runs)) if wall_runs.size else float("nan"),
                 "aborts": int(sum(r["aborts"] for r in flown))}
         wdesc = "the scenario's wind" if args.landing_wind is None else f"{args.landing_wind:g} m/s wind"
-        lt = rep.table(f"{runs} seeded takeoff-track-land runs ({args.landing_scenario}, {wdesc}, "
+        of = f"{len(flown)} of {runs}" if len(flown) < runs else f"{runs}"
+        lt = rep.table(f"{of} seeded takeoff-track-land runs ({args.landing_scenario}, {wdesc}, "
                        f"{args.landing_gains} gains; capture: error < {CAPTURE_M} m)",
                        ["success", "rate", "median err (m)", "p90 err (m)", "max err (m)",
                         "median time to land (s)", "max time to land (s)", "target met"])
         met = len(flown) == runs and land["success_rate"] >= 0.99 and land["median_error_m"] < 0.03
-        lt.add(f"{land['success']}/{runs}", land["success_rate"], land["median_error_m"], land["p90_error_m"],
+        lt.add(f"{land['success']}/{len(flown)}", land["success_rate"], land["median_error_m"], land["p90_error_m"],
                land["max_error_m"], land["median_time_to_land_s"], land["max_time_to_land_s"],
                "yes" if met else "no")
         edges = [0.0, 0.01, 0.02, 0.03, 0.05, 0.07, 0.10, math.inf]
