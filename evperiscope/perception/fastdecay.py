@@ -76,6 +76,9 @@ PREFETCH_ACC = 8
 """Events (raw pixels) ahead whose raw-pixel record / accumulator are prefetched in the scatters. The
 isolated pixels (sensor noise, sparse rims) miss the caches; the out-of-order window alone overlaps too
 few of them."""
+PREFETCH_MAX_EVENTS_PER_PIXEL = 4
+"""From this many events per live pixel on, the raw-pixel pre-sum prefetches nothing per event: its few
+raw pixels stay in cache, and the prefetch's own work (about 1 ns per event) would be the larger cost."""
 
 
 @njit(cache=True, nogil=True)
@@ -146,7 +149,7 @@ def _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height
 
 
 @njit(cache=True, nogil=True, inline="never")
-def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height):
+def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height, prefetch):
     """:func:`_scatter` for dense windows (many events per pixel).
 
     Per event only the time weight ``lut[t - t0]`` is summed, in float64, on the event's *raw* pixel
@@ -160,7 +163,7 @@ def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_t
     npx = width * height
     for i in range(n):
         i1 = i + PREFETCH_RECORD
-        if i1 < n:  # prefetch the raw-pixel sums of events ahead
+        if prefetch and i1 < n:  # prefetch the raw-pixel sums of events ahead
             r1 = np.int64(ev[i1].y) * width + np.int64(ev[i1].x)
             if r1 < npx:
                 _prefetch(racc, r1)
@@ -228,7 +231,7 @@ def _push(b, j, chunks, cnext, bhead, btail, bfill, free, meta):
 @njit(cache=True, nogil=True)
 def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_prev, cand, old, racc, rlist,
             sums, ev, t0, t1, k, t_ref, lut, base, lki, lkw, use_tab, width, height, tau_us, floor, k_std, peak_frac,
-            thr_prev, margin, ring, raw_sum):
+            thr_prev, margin, ring, raw_sum, prefetch):
     """One window. ``sums`` = [n, S1, S2] over live pixels in accumulator units (updated in place).
 
     Returns (n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full_scan).
@@ -238,7 +241,8 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
     s1 = sums[1]
     s2 = sums[2]
     if raw_sum:
-        nc = _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height)
+        nc = _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height,
+                          prefetch)
     else:
         nc = _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height)
     # running sums and new live pixels, once per touched pixel (not per event); the touched pixels' peak
@@ -490,11 +494,12 @@ class FastDecay:
         self.k += 1
         ev = events if events.shape[0] else _EMPTY
         raw = ev.shape[0] >= RAW_SUM_EVENTS_PER_PIXEL * max(self.n_live, 1000)
+        pf = ev.shape[0] < PREFETCH_MAX_EVENTS_PER_PIXEL * max(self.n_live, 1000)
         out = _kernel(self.acc, self.chunks, self.cnext, self.bhead, self.btail, self.bfill, self.free,
                       self.meta, self.above, self.n_above, self.cand, self.old, self.racc, self.rlist, self.sums, ev,
                       np.int64(t0_us), np.int64(t1_us), np.int64(self.k), float(self.t_ref_us), lut, base, lki, lkw,
                       use, self.width, self.height, tau_us, float(floor), float(threshold_k), float(peak_fraction),
-                      float(self.thr_prev), int(margin_px), RING, raw)
+                      float(self.thr_prev), int(margin_px), RING, raw, pf)
         n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full = out
         self.n_above = int(n_above)
         self.thr_prev = float(thr) if n_live else 0.0
