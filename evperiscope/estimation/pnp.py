@@ -59,7 +59,10 @@ SWAP_4 = np.array([2, 3, 0, 1])
 """Front and rear exchanged (FL<->RR, FR<->RL): the ordering a 180 degree yaw error makes."""
 SWAP_MARGIN_PX = 0.5
 """The front/rear-exchanged ordering replaces the given one only when its reprojection error is this much
-(and a third) lower."""
+(and a third) lower ..."""
+SWAP_GOOD_FRAC = 0.01
+"""... and within max(MAX_REPROJ_PX, this x the points' median spacing): close by, with discs cut by the
+image's edge, both orderings fit badly (5-13 px at 0.28 m) and the lower error is no evidence."""
 
 
 def first_pose(img_pts: np.ndarray, obj_pts: np.ndarray, K: np.ndarray, max_tilt_deg: float = 20.0,
@@ -95,7 +98,9 @@ def _first_pose_checked(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m,
         # (when only the exchanged ordering is plausible, the evidence is too weak to turn the frame:
         # far away noise alone makes either ordering implausible now and then)
         return T, why
-    if err_s < err - max(SWAP_MARGIN_PX, err / 3.0):
+    d = np.linalg.norm(img[:, None] - img[None], axis=2)[np.triu_indices(4, 1)]
+    good = max(MAX_REPROJ_PX, SWAP_GOOD_FRAC * float(np.median(d)))
+    if err_s < err - max(SWAP_MARGIN_PX, err / 3.0) and err_s <= good:
         # the pose of the body with image point SWAP_4[i] as propeller i: the EKF predicts (and the
         # association then assigns) the propellers that way round from the next window on
         return Ts, f"{why_s}; front/rear exchanged (reprojection {err_s:.2f} px vs {err:.2f} px)"
