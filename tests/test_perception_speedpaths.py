@@ -263,3 +263,24 @@ def test_bench_pipeline_reports_target_ratio_and_meets_columns(inline):
     assert d["windows"] == 12 and set(d["baseline"]) == set(d["ours"])
     assert d["events_per_window"] == pytest.approx(5000, rel=0.05)
     assert ("--inline: each window generated just before" in rep.notes[0]) == inline
+
+
+def test_capture_is_the_snapshot_of_its_window_even_after_the_state_moves_on():
+    """FastDecay.capture() copies now and scans later: its pixels are those of the window it was taken in."""
+    pl = Pipeline()
+    pc = pl.config.perception
+    W, H = pl.camera.width, pl.camera.height
+    fd = FastDecay(W, H)
+    margin = roi_margin(pc.open_kernel_px, pc.dilate_kernel_px)
+    pairs = []
+    for i, w in enumerate(_mixed_stream(12, seed=5)):
+        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl._lookup, pc.nonzero_floor, pc.threshold_k,
+                  PEAK_FRACTION, margin)
+        if i in (4, 8):
+            pairs.append((fd.capture(), fd.snapshot()))
+    assert len(pairs) == 2 and pairs[0][1].idx.size > 0
+    for cap, snap in pairs:  # read only now, after later windows changed the accumulator
+        np.testing.assert_array_equal(cap.idx, snap.idx)
+        np.testing.assert_array_equal(cap.val, snap.val)
+        np.testing.assert_array_equal(cap.image(), snap.image())
+    assert not np.array_equal(pairs[0][0].val, pairs[1][0].val)

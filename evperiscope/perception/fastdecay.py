@@ -508,12 +508,50 @@ class FastDecay:
         self.n_live = int(n_live)
         return mean, std, vmax, thr, n_above, x0, y0, roi
 
+    def _scale(self) -> float:
+        return math.exp(-(self.t_end_us - self.t_ref_us) / self.tau_us) if self.t_end_us is not None else 1.0
+
     def snapshot(self) -> DecaySnapshot:
         """The non-zero pixels of S now (a dense scan: for viewers, not for the hot path)."""
-        idx = np.flatnonzero(self.acc).astype(np.int32)
-        scale = math.exp(-(self.t_end_us - self.t_ref_us) / self.tau_us) if self.t_end_us is not None else 1.0
-        val = (self.acc[idx].astype(np.float64) * scale).astype(np.float32)
-        return DecaySnapshot(self.width, self.height, idx, val)
+        return _snapshot_of(self.width, self.height, self.acc, self._scale())
+
+    def capture(self) -> "CapturedDecay":
+        """S now, as a copy of the accumulator (one memcpy): the pixel scan of :meth:`snapshot` is done
+        later, when ``idx`` / ``val`` are first read (a viewer's worker thread, off the run loop)."""
+        return CapturedDecay(self.width, self.height, self.acc.copy(), self._scale())
 
 
-__all__ = ["FastDecay", "RING", "pack_lookup"]
+def _snapshot_of(width: int, height: int, acc: np.ndarray, scale: float) -> DecaySnapshot:
+    idx = np.flatnonzero(acc).astype(np.int32)
+    val = (acc[idx].astype(np.float64) * scale).astype(np.float32)
+    return DecaySnapshot(width, height, idx, val)
+
+
+class CapturedDecay:
+    """A copied decay state whose non-zero pixels (``idx``, ``val``, as :class:`DecaySnapshot`) are
+    found on first use; ``image()`` gives the dense (H, W) float32 image."""
+
+    def __init__(self, width: int, height: int, acc: np.ndarray, scale: float) -> None:
+        self.width, self.height = int(width), int(height)
+        self._acc, self._scale = acc, float(scale)
+        self._snap: DecaySnapshot | None = None
+
+    def _resolve(self) -> DecaySnapshot:
+        if self._snap is None:
+            self._snap = _snapshot_of(self.width, self.height, self._acc, self._scale)
+            self._acc = None  # the copy is no longer needed
+        return self._snap
+
+    @property
+    def idx(self) -> np.ndarray:
+        return self._resolve().idx
+
+    @property
+    def val(self) -> np.ndarray:
+        return self._resolve().val
+
+    def image(self) -> np.ndarray:
+        return self._resolve().image()
+
+
+__all__ = ["CapturedDecay", "FastDecay", "RING", "pack_lookup"]
