@@ -343,7 +343,8 @@ def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_r
         ht.add("no touchdown", int(len(flown) - fin.size))
         if len(flown) < runs:
             ht.add("not flown / failed", runs - len(flown))
-    ct = rep.table("Commands over every run", ["NaN commands", "out-of-limit commands", "worst hover latency (windows)"])
+    ct = rep.table("Commands over every run",
+                   ["NaN commands", "out-of-limit commands", "worst hover latency (windows)"])
     ct.add(n_nan, n_bad, worst_hover)
     n_tr = sum(j["kind"] == "tracking" for j in jobs)
     rep.notes.append(f"wall time {wall:.1f} s on this machine, {n_jobs} job(s) ({n_tr} tracking runs, "
