@@ -85,7 +85,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true",
                    help="skip the runs already in --results (same protocol and seed) and report over all")
     p.add_argument("--report-only", action="store_true",
-                   help="with --resume: fly nothing, report over the runs in --results (missing runs listed)")
+                   help="fly nothing: report over the runs in --results (implies --resume; missing runs listed)")
     p.add_argument("--skip-takeoff-render", action="store_true",
                    help="landing runs: no events while PX4 climbs on its own (faster; acquisition from cold)")
 
