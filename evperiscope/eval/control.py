@@ -347,8 +347,10 @@ def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_r
                    ["NaN commands", "out-of-limit commands", "worst hover latency (windows)"])
     ct.add(n_nan, n_bad, worst_hover)
     n_tr = sum(j["kind"] == "tracking" for j in jobs)
-    rep.notes.append(f"wall time {wall:.1f} s on this machine, {n_jobs} job(s) ({n_tr} tracking runs, "
-                     f"{len(jobs) - n_tr} landing runs; {n_resumed} taken from --results)")
+    flown_now = "report only, nothing flown" if getattr(args, "report_only", False) else \
+        f"wall time {wall:.1f} s on this machine, {n_jobs} job(s)"
+    rep.notes.append(f"{flown_now} ({n_tr} tracking runs, {len(jobs) - n_tr} landing runs; "
+                     f"{n_resumed} taken from --results)")
     for r in failed:
         rep.notes.append(f"run FAILED ({r['kind']} seed {r['seed']}): {r['error']}")
     rep.notes.append("tracking error = true T_cam_body position minus the target (0, 0, 1.5 m), scored while "
