@@ -67,17 +67,18 @@ from .pid import PID, PIDGains, wrap_pi
 GAIN_PRESETS: dict[str, dict[str, float]] = {
     "field": {},
     "wind": {"kp_xy": 4.0, "ki_xy": 2.0, "kd_xy": 1.0, "kp_z": 3.0, "ki_z": 1.0, "kd_z": 1.0},
-    "gust": {"kp_xy": 6.0, "ki_xy": 2.0, "kd_xy": 1.5, "kp_z": 3.0, "ki_z": 1.0, "kd_z": 1.0,
-             "kp_yaw": 4.0, "ki_yaw": 1.0, "kd_yaw": 0.0, "dob_gain": 0.4, "dob_yaw_gain": 0.5,
+    "gust": {"kp_xy": 4.0, "ki_xy": 2.0, "kd_xy": 1.0, "kp_z": 3.0, "ki_z": 1.0, "kd_z": 1.0,
+             "kp_yaw": 3.0, "ki_yaw": 0.5, "kd_yaw": 0.0, "dob_gain": 0.4, "dob_yaw_gain": 0.5,
              "max_vel_xy_mps": 0.8},
 }
 """Named gain sets. ``field`` = the original system's gains (the ControlConfig defaults, facts.md).
 ``wind`` = stiffer planar / vertical gains tuned for 10-15 mph gusts (kd damps the motion measured by the
 filtered derivative of the position, on top of PX4's own velocity loop); limits unchanged.
-``gust`` = the disturbance observer on (module docstring, 0.4 of the estimated disturbance cancelled), stiffer
-planar and yaw gains, and a 0.8 m/s planar limit: in 15 mph gusts the 0.5 m/s field limit is what bounds the
-error (the compensation alone needs more), and a fuller compensation shakes the yaw (rotor torque imbalance of
-the harder manoeuvres); yaw kp 4 / ki 1 without D (kp 8 goes unstable in simulation)."""
+``gust`` = the ``wind`` planar gains with the disturbance observers on (module docstring: 0.4 of the estimated
+planar and 0.5 of the yaw disturbance cancelled), yaw kp 3 / ki 0.5 without D, and a 0.8 m/s planar limit: in
+15 mph gusts the 0.5 m/s field limit is what bounds the error (the compensation alone needs more); stiffer planar
+gains or a fuller compensation shake the yaw (rotor torque imbalance of the harder manoeuvres, and the yaw
+estimate's errors during them), yaw kp 8 goes unstable in simulation."""
 
 
 def with_gains(cfg: ControlConfig, preset: str) -> ControlConfig:
