@@ -56,6 +56,9 @@ def add_arguments(p) -> None:
     p.add_argument("--jsonl", metavar="FILE.jsonl", default=None,
                    help="append each finished run here as a JSON line; runs already in the file (same mode, "
                         "relpose, seed, timeout) are read back instead of re-run (resume)")
+    p.add_argument("--gains", choices=("field", "wind", "gust"), default="gust",
+                   help="the UAV controller's gain preset in the closed loop (default gust: the preset that meets "
+                        "the control targets in 10-15 mph wind; field = the original node's gains)")
     p.add_argument("--no-feedforward", action="store_true",
                    help="closed loop: UAV controller without the UGV-velocity feed-forward (PID only)")
     p.add_argument("--uav-model", action="store_true",
@@ -273,7 +276,7 @@ class ClosedLoopDriver:
 
 def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "estimated",
                     rrd: str | None = None, depth_rate_hz: float = 5.0, hold_s: float = 0.5,
-                    feedforward: bool = True) -> dict:
+                    feedforward: bool = True, gains: str = "gust") -> dict:
     """One seeded ``foliage`` run of the full loop; returns its metrics (JSON-serialisable).
 
     Simulator (events, wind 10-15 mph, depth, VIO) + pipeline + mission (control's ``fly``) +
@@ -281,6 +284,8 @@ def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "est
     the UGV's estimate reaches the goal, at a collision, or after ``duration_s`` of simulated time.
     ``feedforward``: the UGV's commanded (v, omega) goes to the UAV controller as feed-forward (control's
     ``fly(ugv_feedforward=True)``); False = PID only (the UAV lags the moving UGV).
+    ``gains``: the controller's gain preset (control's ``with_gains``: field / wind / gust; default gust, the
+    preset that meets the control issue's tracking targets in 10-15 mph wind).
     ``rrd``: record the run (pipeline entities, map tiles, UAV / UGV trajectories, depth frustum, plans) there.
     """
     import time
@@ -301,14 +306,21 @@ def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "est
     wind = float(np.random.default_rng(seed).uniform(10, 15)) * MPH
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
+    import dataclasses
+
+    from ..config import Config
+    from ..control.controller import with_gains
+
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, control=with_gains(cfg.control, gains))
     summary = fly("foliage", seed=seed, duration_s=duration_s, ugv_driver=drv, sim_kwargs={"wind_mps": wind},
-                  observers=observers, control=control, ugv_feedforward=feedforward)
+                  observers=observers, control=control, ugv_feedforward=feedforward, config=cfg)
     xy = np.array(drv.ugv_xy)
     goal = np.asarray(world.waypoint)
     final = float(np.hypot(*(xy[-1] - goal))) if len(xy) else float("nan")
     m = drv.metrics()
     return {"seed": seed, "mode": "closed-loop", "relpose": relpose, "duration_s": duration_s, "feedforward": bool(feedforward),
-            "success": bool(final <= 0.3 and not m["collided"]), "final_error_m": final, **m,
+            "gains": gains, "success": bool(final <= 0.3 and not m["collided"]), "final_error_m": final, **m,
             "wind_mph": wind / MPH, "time_to_tracking_s": summary.get("time_to_tracking_s"),
             "sim_s": summary.get("sim_s"), "wall_s": time.perf_counter() - wall0,
             "cpu_s": time.process_time() - cpu0, "realtime_factor": summary.get("realtime_factor"),
@@ -336,11 +348,13 @@ def _jsonable(o):
 
 
 def _run_key(r: dict) -> tuple:
-    return (r.get("mode"), r.get("relpose"), r.get("seed"), r.get("duration_s"), r.get("feedforward", True))
+    gains = r.get("gains", "field") if r.get("mode") == "closed-loop" else None  # earlier records: field gains
+    return (r.get("mode"), r.get("relpose"), r.get("seed"), r.get("duration_s"), r.get("feedforward", True), gains)
 
 
 def _load_jsonl(path) -> dict:
-    """Runs already in a per-run JSONL file, by (mode, relpose, seed, duration); unreadable lines are skipped."""
+    """Runs already in a per-run JSONL file, by (mode, relpose, seed, duration, feed-forward, gains); unreadable
+    lines are skipped."""
     import json
     from pathlib import Path
 
@@ -383,11 +397,11 @@ def _uav_model_job(kw: dict) -> dict:
 
 def run_many(seeds, mode: str = "closed-loop", relpose: str = "estimated", duration_s: float = 75.0,
              depth_rate_hz: float = 5.0, jobs: int = 1, jsonl: str | None = None, rrd: str | None = None,
-             progress=None, feedforward: bool = True) -> list[dict]:
+             progress=None, feedforward: bool = True, gains: str = "gust") -> list[dict]:
     """Run seeds (closed loop or UAV model) in ``jobs`` worker processes; results in seed order.
 
     ``jsonl``: every finished run is appended there as one JSON line; runs already in the file with the same
-    mode, relpose, seed and duration are read back instead of re-run (resume after an interruption).
+    mode, relpose, seed, duration, feed-forward and gains are read back instead of re-run (resume).
     ``rrd`` records the first seed (a fresh run even when the file has it). ``progress(run_dict)`` is called
     as each run finishes.
     """
@@ -402,14 +416,15 @@ def run_many(seeds, mode: str = "closed-loop", relpose: str = "estimated", durat
     results: dict[int, dict] = {}
     todo = []
     for i, s in enumerate(seeds):
-        key = (mode, relpose, s, duration_s, bool(feedforward) if mode == "closed-loop" else True)
+        cl = mode == "closed-loop"
+        key = (mode, relpose, s, duration_s, bool(feedforward) if cl else True, gains if cl else None)
         if key in done and not (rrd and i == 0):
             results[s] = done[key] | {"resumed": True}
             continue
         if mode == "closed-loop":
             todo.append((s, _closed_loop_job, {"seed": s, "duration_s": duration_s, "relpose": relpose,
                                                "depth_rate_hz": depth_rate_hz, "feedforward": feedforward,
-                                               "rrd": rrd if i == 0 else None}))
+                                               "gains": gains, "rrd": rrd if i == 0 else None}))
         else:
             todo.append((s, _uav_model_job, {"seed": s, "relpose": relpose, "depth_rate_hz": depth_rate_hz,
                                              "timeout_s": duration_s}))
@@ -459,7 +474,8 @@ def _fmt(v):
 def _closed_loop_report(args, runs) -> Report:
     rep = Report(f"evperiscope eval navigation: {len(runs)} seeded foliage runs, full closed loop "
                  f"(relpose {runs[0]['relpose'] if runs else '?'}, UGV feed-forward "
-                 f"{'on' if (runs[0].get('feedforward', True) if runs else True) else 'off'})")
+                 f"{'on' if (runs[0].get('feedforward', True) if runs else True) else 'off'}, UAV gains "
+                 f"{runs[0].get('gains', 'field') if runs else '?'})")
     t = rep.table("Runs (event simulator + pipeline + mission/PID at 200 Hz + map/A*/primitives/tracker)",
                   ["seed", "success", "final_err_m", "path_m", "nav_time_s", "uav_pos_rmse_m", "uav_yaw_rmse_deg",
                    "uav_mean_x_m", "wind_mph", "cpu_s", "realtime_factor"])
@@ -503,7 +519,7 @@ def run(args) -> Report:
                   f"cpu {_fmt(r.get('cpu_s')):.0f} s", file=sys.stderr, flush=True)
 
         runs = run_many(seeds, "closed-loop", relpose, timeout, args.depth_rate, jobs=args.jobs, jsonl=args.jsonl,
-                        rrd=args.rrd, progress=progress, feedforward=not args.no_feedforward)
+                        rrd=args.rrd, progress=progress, feedforward=not args.no_feedforward, gains=args.gains)
         return _closed_loop_report(args, runs)
     if args.rrd:
         runs = []
