@@ -280,7 +280,15 @@ def test_capture_is_the_snapshot_of_its_window_even_after_the_state_moves_on():
             pairs.append((fd.capture(), fd.snapshot()))
     assert len(pairs) == 2 and pairs[0][1].idx.size > 0
     for cap, snap in pairs:  # read only now, after later windows changed the accumulator
+        # the viewer's uint8 image straight from the copy = the sparse pixels scaled to their maximum (+-1 LSB:
+        # the time scale is applied before rounding on one side only)
+        ref = np.zeros(W * H, np.uint8)
+        ref[snap.idx] = cv2.convertScaleAbs(snap.val, alpha=255.0 / float(snap.val.max())).ravel()
+        got = cap.u8()
+        assert got.shape == (H, W) and got.max() == 255
+        assert int(np.abs(got.astype(int).ravel() - ref.astype(int)).max()) <= 1
         np.testing.assert_array_equal(cap.idx, snap.idx)
         np.testing.assert_array_equal(cap.val, snap.val)
         np.testing.assert_array_equal(cap.image(), snap.image())
+        assert int(np.abs(cap.u8().astype(int) - got.astype(int)).max()) <= 1  # after the scan: the sparse path
     assert not np.array_equal(pairs[0][0].val, pairs[1][0].val)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 
+import cv2
 import numpy as np
 from numba import njit, types
 from numba.core import cgutils
@@ -552,6 +553,26 @@ class CapturedDecay:
 
     def image(self) -> np.ndarray:
         return self._resolve().image()
+
+    def u8(self, out: np.ndarray | None = None) -> np.ndarray:
+        """The (H, W) uint8 image scaled to 0 .. its maximum, straight from the copied accumulator (the
+        global time scale cancels in that normalisation, so no pixel scan): what a viewer draws."""
+        if self._acc is None:  # already scanned: from the sparse pixels
+            snap = self._snap
+            u8 = np.zeros(self.width * self.height, np.uint8) if out is None else out.reshape(-1)
+            u8.fill(0)
+            m = float(snap.val.max()) if snap.val.size else 0.0
+            if m > 0 and np.isfinite(m):
+                u8[snap.idx] = cv2.convertScaleAbs(snap.val, alpha=255.0 / m).ravel()
+            return u8.reshape(self.height, self.width)
+        acc = self._acc.reshape(self.height, self.width)
+        m = float(acc.max()) if acc.size else 0.0
+        if out is None:
+            out = np.empty((self.height, self.width), np.uint8)
+        if not (m > 0 and np.isfinite(m)):
+            out.fill(0)
+            return out
+        return cv2.convertScaleAbs(acc, dst=out, alpha=255.0 / m)
 
 
 __all__ = ["CapturedDecay", "FastDecay", "RING", "pack_lookup"]

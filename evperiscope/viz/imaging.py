@@ -71,6 +71,8 @@ def decay_u8_from(src) -> np.ndarray | None:
     """uint8 decay image (0 .. its maximum) from :func:`decay_source`'s output (any thread)."""
     if src is None:
         return None
+    if callable(getattr(src, "u8", None)):
+        return src.u8()
     if hasattr(src, "idx"):
         val = np.asarray(src.val, dtype=np.float32)
         u8 = np.zeros(int(src.width) * int(src.height), np.uint8)
@@ -148,7 +150,12 @@ class DecayJpeg:
         """The BGR image of :func:`decay_source`'s output (a view of the reused buffer), or None."""
         if src is None:
             return None
-        if hasattr(src, "idx"):
+        if callable(getattr(src, "u8", None)):  # a captured state: scaled straight from its dense copy
+            h, w = int(src.height), int(src.width)
+            if self._u8 is None or self._u8.shape != (h, w):
+                self._u8 = np.empty((h, w), np.uint8)
+            u8 = src.u8(self._u8)
+        elif hasattr(src, "idx"):
             h, w = int(src.height), int(src.width)
             if self._u8 is None or self._u8.shape != (h, w):
                 self._u8 = np.empty((h, w), np.uint8)
