@@ -176,6 +176,36 @@ def _circle3(x1, y1, x2, y2, x3, y3):
     return x1 + ux, y1 + uy, np.sqrt(ux * ux + uy * uy)
 
 
+@njit(cache=True)
+def _refine_circle(xs, ys, cand, cx, cy, r, tau_px, tau_frac, spread):
+    """Two rounds of Kasa fits on the candidate points within the band ``max(tau_px, tau_frac r, spread)``
+    of the current circle: (ok, cx, cy, r, points used, rms misfit of those points)."""
+    n = xs.shape[0]
+    sel = np.zeros(n, np.bool_)
+    used = 0
+    for it in range(2):
+        tau = max(tau_px, tau_frac * r, spread)
+        used = 0
+        for i in range(n):
+            s_ = False
+            if cand[i]:
+                e = np.sqrt((xs[i] - cx) ** 2 + (ys[i] - cy) ** 2) - r
+                s_ = abs(e) <= tau
+            sel[i] = s_
+            if s_:
+                used += 1
+        ncx, ncy, nr = _kasa(xs, ys, sel, cx, cy)
+        if nr <= 0:
+            return False, cx, cy, r, used, 0.0
+        cx, cy, r = ncx, ncy, nr
+    ss = 0.0
+    for i in range(n):
+        if sel[i]:
+            e = np.sqrt((xs[i] - cx) ** 2 + (ys[i] - cy) ** 2) - r
+            ss += e * e
+    return True, cx, cy, r, used, np.sqrt(ss / max(used, 1))
+
+
 @njit(cache=True, nogil=True)
 def _kasa(xs, ys, sel, ox, oy):
     """Algebraic (Kasa) circle fit of the selected points, about the origin (ox, oy): (cx, cy, r) or r = -1."""
@@ -401,66 +431,20 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, acc, 
         spread = 2.0 * np.median(hd[:ne])
         if level > 0:
             # the walked envelope is the rim: refine on it
-            sel = np.zeros(ne, np.bool_)
-            used = 0
-            ok = True
-            for it in range(2):
-                tau = max(tau_px, tau_frac * r, spread)
-                used = 0
-                for j in range(ne):
-                    e = np.sqrt((ex[j] - cx) ** 2 + (ey[j] - cy) ** 2) - r
-                    sel[j] = abs(e) <= tau
-                    if sel[j]:
-                        used += 1
-                ncx, ncy, nr = _kasa(ex[:ne], ey[:ne], sel, cx, cy)
-                if nr <= 0:
-                    ok = False
-                    break
-                cx, cy, r = ncx, ncy, nr
-            if not ok:
-                continue
-            ss = 0.0
-            for j in range(ne):
-                if sel[j]:
-                    e = np.sqrt((ex[j] - cx) ** 2 + (ey[j] - cy) ** 2) - r
-                    ss += e * e
-            out_c[c, 0] = cx
-            out_c[c, 1] = cy / sv
-            out_r[c] = r
-            out_n[c] = used
-            out_rms[c] = np.sqrt(ss / max(used, 1))
-            continue
-        sel = np.zeros(nb, np.bool_)
-        used = 0
-        ok = True
-        for it in range(2):
-            tau = max(tau_px, tau_frac * r, spread)
-            used = 0
+            ok, cx, cy, r, used, rms = _refine_circle(ex[:ne], ey[:ne], np.ones(ne, np.bool_), cx, cy, r,
+                                                      tau_px, tau_frac, spread)
+        else:
+            cand = np.empty(nb, np.bool_)
             for i in range(nb):
-                s_ = False
-                if bl[i] == c and not be[i]:
-                    e = np.sqrt((bx[i] - cx) ** 2 + (by[i] - cy) ** 2) - r
-                    s_ = abs(e) <= tau
-                sel[i] = s_
-                if s_:
-                    used += 1
-            ncx, ncy, nr = _kasa(bx[:nb], by[:nb], sel, cx, cy)
-            if nr <= 0:
-                ok = False
-                break
-            cx, cy, r = ncx, ncy, nr
+                cand[i] = bl[i] == c and not be[i]
+            ok, cx, cy, r, used, rms = _refine_circle(bx[:nb], by[:nb], cand, cx, cy, r, tau_px, tau_frac, spread)
         if not ok:
             continue
-        ss = 0.0
-        for i in range(nb):
-            if sel[i]:
-                e = np.sqrt((bx[i] - cx) ** 2 + (by[i] - cy) ** 2) - r
-                ss += e * e
         out_c[c, 0] = cx
         out_c[c, 1] = cy / sv
         out_r[c] = r
         out_n[c] = used
-        out_rms[c] = np.sqrt(ss / max(used, 1))
+        out_rms[c] = rms
 
 
 @dataclass(frozen=True)
