@@ -19,7 +19,12 @@ def real_dir() -> Path:
 
 
 try:  # no example database in the work tree; runs stay reproducible from their seeds
+    import tempfile
+
     from hypothesis import settings as _hyp_settings
+    from hypothesis.configuration import set_hypothesis_home_dir
+
+    set_hypothesis_home_dir(str(Path(tempfile.gettempdir()) / "evperiscope-tests-hypothesis"))  # not the work tree
 
     _hyp_settings.register_profile("evperiscope", database=None, derandomize=True)
     _hyp_settings.load_profile("evperiscope")
