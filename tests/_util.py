@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -30,3 +31,23 @@ def random_events(n: int, seed: int, width: int = 640, height: int = 480,
     ev["t"] = t0 + np.sort(rng.integers(0, span_us, n))
     ev["p"] = rng.integers(0, 2, n)
     return ev
+
+
+@dataclass
+class MissionResult:
+    """Just the WindowResult fields the controller and the mission read."""
+
+    t1_us: int
+    pose_valid: bool = True
+    stable: bool = True
+    state: np.ndarray | None = None
+    track_state: str = "tracking"
+    T_cam_body: np.ndarray | None = None
+
+
+def mission_result(t_us, p=(0.0, 0.0, 1.5), yaw=0.0, valid=True, stable=True, track="tracking") -> MissionResult:
+    """A window result at camera-frame position ``p`` (m) and yaw (rad); no state when not ``valid``."""
+    s = np.zeros(12)
+    s[:3] = p
+    s[5] = yaw
+    return MissionResult(t_us, valid, stable, s if valid else None, track)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -13,25 +12,13 @@ from evperiscope.control.controller import Target, VelocityController, feedforwa
 from evperiscope.control.mission import Mission, VehicleState
 from evperiscope.errors import InputError
 
+from _util import mission_result
+
 T0 = 1_700_000_000_000_000
 W = 5000
 
 
-@dataclass
-class R:
-    t1_us: int
-    pose_valid: bool = True
-    stable: bool = True
-    state: np.ndarray | None = None
-    track_state: str = "tracking"
-    T_cam_body: np.ndarray | None = None
-
-
-def res(t_us, p, yaw=0.0, valid=True):
-    s = np.zeros(12)
-    s[:3] = p
-    s[5] = yaw
-    return R(t_us, valid, True, s if valid else None)
+res = mission_result
 
 
 @pytest.mark.parametrize("yaw_deg", [0.0, 90.0, -135.0, 180.0])

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -15,27 +14,13 @@ from evperiscope.control.controller import within_limits
 from evperiscope.control.mission import Mission, VehicleState
 from evperiscope.messages import VehicleAction
 
+from _util import MissionResult, mission_result
+
 T0 = 1_700_000_000_000_000
 W = 5000
 
 
-@dataclass
-class R:
-    """Just the WindowResult fields the mission reads."""
-
-    t1_us: int
-    pose_valid: bool = True
-    stable: bool = True
-    state: np.ndarray | None = None
-    track_state: str = "tracking"
-    T_cam_body: np.ndarray | None = None
-
-
-def res(t_us, p=(0.0, 0.0, 1.5), yaw=0.0, valid=True, stable=True, track="tracking"):
-    s = np.zeros(12)
-    s[:3] = p
-    s[5] = yaw
-    return R(t_us, valid, stable, s if valid else None, track)
+R, res = MissionResult, mission_result
 
 
 class Runner:
