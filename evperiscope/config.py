@@ -72,6 +72,10 @@ class EstimationConfig:
     max_predict_s: float = _f(0.5, "s", "coast on prediction at most this long before the pose is invalid", 0.0, 10.0)
     tilt_prior_deg: float = _f(3.6, "deg", "level-hover prior on roll and pitch: its std for one second of updates up to tilt_prior_range_m; 0 disables", 0.0, 90.0)
     tilt_prior_range_m: float = _f(2.0, "m", "beyond this range the level prior's std shrinks with (this / range)^2, as the tilt information of the propeller centres does (far away the tilt is barely observable and the estimate stays near level); 0: the same std at every range", 0.0, 100.0)
+    attitude_sigma_deg: float = _f(1.0, "deg", "attitude input (the UAV's gravity-aligned roll/pitch: autopilot IMU or VIO): std of its tilt per sample; used only when an attitude input is given (evperiscope run --attitude-topic, eval pose --attitude), it then replaces the level prior; 0 ignores the input", 0.0, 90.0)
+    attitude_max_age_s: float = _f(0.1, "s", "attitude input: use the sample nearest in time to the window end, none farther than this", 0.0, 10.0)
+    camera_roll_deg: float = _f(0.0, "deg", "attitude input: tilt of the event camera against gravity about its X axis (UGV IMU roll with the mount); 0 and camera_pitch_deg 0 = looking straight up, gravity = -Z_cam", -90.0, 90.0)
+    camera_pitch_deg: float = _f(0.0, "deg", "attitude input: tilt of the event camera against gravity about its Y axis (UGV IMU pitch with the mount)", -90.0, 90.0)
 
 
 @dataclass(frozen=True)

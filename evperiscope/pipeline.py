@@ -25,6 +25,7 @@ import numpy as np
 from .camera import CameraModel
 from .config import Config
 from .errors import CalibrationError, ConfigError
+from .estimation.attitude import camera_gravity, pick_sample
 from .estimation.ekf import PoseEKF, state_from_T
 from .estimation.ordering import associate, layout_residuals, order_by_angle, order_by_geometry, permutations
 from .estimation.pnp import first_pose, position_from_spacing, rims_match_pose
@@ -53,6 +54,8 @@ RADIUS_DISCS = 1.5
 """While tracking, the outlier radius shrinks to this many predicted disc radii (+3 px) when that is smaller."""
 MAX_SHAPE_RESIDUAL = 0.08
 """Before tracking, the centroids must fit the frame layout this well (normalized similarity misfit)."""
+ATTITUDE_FORCE_AFTER = 5
+"""Attitude samples rejected by the gate in a row before the next one is fused ungated (the filter drifted)."""
 
 
 @dataclass
@@ -77,6 +80,8 @@ class WindowResult:
     threshold: float = 0.0
     n_foreground: int = 0
     position_only: bool = False
+    attitude_used: bool = False
+    """An attitude-input sample (the UAV's own roll/pitch) was fused in this window."""
     _snapshot: "DecaySnapshot | _LazySnapshot | None" = field(default=None, repr=False)
     _segmentation: Segmentation | None = field(default=None, repr=False)
     _decay: np.ndarray | None = field(default=None, repr=False)
@@ -186,6 +191,7 @@ class Pipeline:
             self.ekf.set_noise(e.q_pose, e.q_vel, e.r_px2)
             self.ekf.p0_pose, self.ekf.p0_vel = e.p0_pose, e.p0_vel
         self.ekf.disc_radius_m = float(g.prop_radius_m) if cfg.perception.rim_fit else 0.0
+        self._g_cam = camera_gravity(e.camera_roll_deg, e.camera_pitch_deg)
 
     def set_config(self, cfg: Config) -> dict[str, tuple]:
         """Use ``cfg`` from the next window on; returns the changed fields ``{"section.field": (old, new)}``."""
@@ -220,9 +226,20 @@ class Pipeline:
         self._count_ema: np.ndarray | None = None
         self._perm_score: np.ndarray | None = None
         self._perm_windows = 0
+        self._att_t_us: int | None = None
+        self._att_rejected = 0
 
     # ------------------------------------------------------------ step
-    def step(self, window: Window) -> WindowResult:
+    def step(self, window: Window, attitude=None) -> WindowResult:
+        """Process one window.
+
+        ``attitude`` (optional): the UAV's own gravity-aligned attitude, an
+        :class:`~evperiscope.estimation.attitude.AttitudeSample` or a table with
+        ``nearest(t_us, max_age_us)`` (:class:`~evperiscope.estimation.attitude.AttitudeTable`).
+        While tracking, the sample nearest to the window end (within
+        ``estimation.attitude_max_age_s``) updates the EKF's roll/pitch once and replaces the
+        level prior; ``estimation.attitude_sigma_deg`` = 0 ignores it.
+        """
         cfg = self.config
         pc, ec = cfg.perception, cfg.estimation
         notes: list[str] = []
@@ -351,6 +368,7 @@ class Pipeline:
         # 5. estimate
         T = None
         pose_valid = False
+        attitude_used = False
         if self.mode == "detect":
             pass
         elif not ekf.initialized:
@@ -402,6 +420,9 @@ class Pipeline:
                         notes.append("first position from rotor spacing")
         else:
             if self.mode == "full":
+                att = None
+                if attitude is not None and ec.attitude_sigma_deg > 0:
+                    att = pick_sample(attitude, window.t1_us, int(round(ec.attitude_max_age_s * 1e6)))
                 m = int(use.sum())
                 if m >= ec.min_propellers:
                     sel = np.flatnonzero(use)
@@ -409,6 +430,8 @@ class Pipeline:
                     prior = math.radians(ec.tilt_prior_deg) * math.sqrt(1e6 / max(window.duration_us, 1))
                     if ec.tilt_prior_range_m > 0:
                         prior *= min(1.0, (ec.tilt_prior_range_m / max(float(ekf.x[2]), 0.05)) ** 2)
+                    if att is not None:
+                        prior = 0.0  # the UAV's own attitude replaces the level prior
                     meas = ordered
                     if pc.rim_fit:
                         meas, sel = self._rim_measurements(seg, ordered, sel, radius)
@@ -422,6 +445,8 @@ class Pipeline:
                         notes.append(f"update from {m} propellers")
                 elif valid and self.tracker.stable:
                     self._bad_updates += 1
+                if att is not None and att.t_us != self._att_t_us:
+                    attitude_used = self._attitude_update(att, notes)
             elif valid:
                 p = position_from_spacing(ordered, self.B, self.K)
                 if p is not None:
@@ -489,9 +514,24 @@ class Pipeline:
             raw_centroids=raw, ordered_centroids=ordered, reprojected=reproj, T_cam_body=T, state=state,
             cov=cov, track_state=ts, pose_valid=pose_valid, stable=self.tracker.stable, timings_ms=tm,
             notes=notes, threshold=seg.threshold, n_foreground=n_fg, position_only=self.mode == "position",
-            _snapshot=snap, _segmentation=seg)
+            attitude_used=attitude_used, _snapshot=snap, _segmentation=seg)
         self._index += 1
         return res
+
+    def _attitude_update(self, att, notes: list[str]) -> bool:
+        """Fuse one attitude sample (once); gated like the pixels, forced after 5 rejections in a row."""
+        ec = self.config.estimation
+        self._att_t_us = att.t_us
+        g_cam = att.gravity_cam if att.gravity_cam is not None else self._g_cam
+        age_s = (int(self.ekf.t_us) - int(att.t_us)) * 1e-6
+        gate = ec.gate_chi2 if self._att_rejected < ATTITUDE_FORCE_AFTER else 0.0
+        ok = self.ekf.update_gravity(att.gravity_body, g_cam, math.radians(ec.attitude_sigma_deg), age_s, gate)
+        if ok:
+            self._att_rejected = 0
+        else:
+            self._att_rejected += 1
+            notes.append("attitude input rejected by the gate")
+        return ok
 
     def _seed_from_blobs(self, seg: Segmentation, k: int, min_px: int) -> np.ndarray | None:
         """Cold start: the k largest connected blobs when they look like the frame (else None: k-means++).

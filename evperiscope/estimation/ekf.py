@@ -346,6 +346,29 @@ def numeric_jacobian(x: np.ndarray, B: np.ndarray, sel: np.ndarray, K: np.ndarra
     return J
 
 
+def gravity_hx_jac(x: np.ndarray, g_cam: np.ndarray, age_s: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Attitude-input measurement: predicted gravity in the body frame (2,) and its Jacobian (2, 12).
+
+    ``h(x) = (R_cam_body(Theta')^T g_cam)[:2]``, the horizontal (body x, y) components of the unit
+    gravity direction in the body frame (near level each is about one tilt angle in rad: x ~ pitch,
+    y ~ -roll; the third component carries no extra information). ``g_cam`` is gravity in the camera
+    frame, ``(0, 0, -1)`` for a camera looking straight up, and then ``h`` does not depend on yaw.
+    ``age_s`` > 0: the sample is that much older than the state; it is compared with the attitude
+    of that time, ``Theta' = Theta - age_s * omega`` (latency compensation through the EKF's rates).
+    """
+    x = np.asarray(x, dtype=np.float64).ravel()
+    g = np.asarray(g_cam, dtype=np.float64).ravel()
+    a = float(age_s)
+    R, dr, dp, dy = _rot_and_derivs(x[3] - a * x[9], x[4] - a * x[10], x[5] - a * x[11])
+    h = (R.T @ g)[:2]
+    H = np.zeros((2, 12))
+    for j, D in enumerate((dr, dp, dy)):
+        d = (D.T @ g)[:2]
+        H[:, 3 + j] = d
+        H[:, 9 + j] = -a * d
+    return h, H
+
+
 def state_from_T(T: np.ndarray) -> np.ndarray:
     x = np.zeros(12)
     x[:3] = T[:3, 3]
@@ -486,6 +509,38 @@ class PoseEKF:
         y = -self.kf.x[3:5].copy()
         _update(self.kf.x, self.kf.P, y, H, np.full(2, float(sigma_rad) ** 2))
 
+    def update_gravity(self, g_body: np.ndarray, g_cam: np.ndarray, sigma_rad: float, age_s: float = 0.0,
+                       gate_chi2: float = 0.0) -> bool:
+        """Attitude input: gravity measured in the body frame (the UAV's own roll/pitch), yaw-free.
+
+        ``g_body``: unit gravity direction in the UAV body frame (``R_world_body^T (0, 0, -1)``) from
+        the autopilot or VIO; ``g_cam``: gravity in the camera frame (the UGV's tilt); ``sigma_rad``:
+        std per component (about the tilt's std); ``age_s``: how much older the sample is than the
+        state (see :func:`gravity_hx_jac`). ``gate_chi2`` > 0 rejects an innovation beyond that
+        Mahalanobis distance (2 dof). Returns whether the update was applied. Does not count as a
+        measurement for coasting (``t_update_us`` is the pixels').
+        """
+        g = np.asarray(g_body, dtype=np.float64).ravel()
+        n = float(np.linalg.norm(g))
+        if not (np.isfinite(n) and n > 0 and sigma_rad > 0):
+            return False
+        z = g[:2] / n
+        h, H = gravity_hx_jac(self.kf.x, g_cam, age_s)
+        y = z - h
+        r = np.full(2, float(sigma_rad) ** 2)
+        S = H @ self.kf.P @ H.T + np.diag(r)
+        d2 = float(y @ np.linalg.solve(S, y))
+        if not np.isfinite(d2) or (gate_chi2 > 0 and d2 > gate_chi2):
+            return False
+        if self.compiled:
+            _update(self.kf.x, self.kf.P, y, H, r)
+        else:
+            self.kf.update(z, lambda x: gravity_hx_jac(x, g_cam, age_s)[1],
+                           lambda x: gravity_hx_jac(x, g_cam, age_s)[0], R=np.diag(r))
+            self.kf.x = np.asarray(self.kf.x, dtype=np.float64).ravel()
+        self.kf.x[3:6] = wrap_angle(self.kf.x[3:6])
+        return True
+
     def update_position(self, p: np.ndarray, var_m2: np.ndarray) -> None:
         """Linear update of the position alone (position-only mode)."""
         H = np.zeros((3, 12))
@@ -498,4 +553,4 @@ class PoseEKF:
         return T_from_state(self.kf.x)
 
 
-__all__ = ["PoseEKF", "hx", "jacobian", "disc_hx", "disc_jacobian", "numeric_jacobian", "state_from_T", "T_from_state", "DT_NOMINAL_S"]
+__all__ = ["PoseEKF", "gravity_hx_jac", "hx", "jacobian", "disc_hx", "disc_jacobian", "numeric_jacobian", "state_from_T", "T_from_state", "DT_NOMINAL_S"]

@@ -54,6 +54,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--config", help="pipeline config (TOML or ROS 2 YAML); default: the defaults")
     parser.add_argument("--unseen", action="store_true",
                         help="other lens (pinhole, 5 coefficients), other frame and propellers, other yaw/wind/seeds")
+    parser.add_argument("--attitude", action="store_true",
+                        help="also run each altitude with the attitude input (the simulated UAV's VIO roll/pitch, "
+                             "with its latency and noise) and print those rows ('aided') beside the vision-only ones")
     parser.add_argument("--robustness", action="store_true",
                         help="instead of Table 1: intruder lock, reacquisition after a 1 s blackout, 180 deg "
                              "acquisition errors, NaN (default and unseen setups)")
@@ -78,8 +81,13 @@ def unseen_setup():
 
 
 def run_hover(altitude_m: float, seed: int, duration_s: float, cfg, camera=None, geometry=None,
-              settle_s: float = 0.25, overrides: dict | None = None) -> dict:
-    """Run one hover in memory; returns errors (N, 6) (m, deg), validity counts and timings."""
+              settle_s: float = 0.25, overrides: dict | None = None, attitude: bool = False) -> dict:
+    """Run one hover in memory; returns errors (N, 6) (m, deg), validity counts and timings.
+
+    ``attitude``: feed the pipeline the UAV's VIO attitude (the simulator's :class:`VioSensor`:
+    its latency, rate and noise, never the truth) as the attitude input.
+    """
+    from ..estimation.attitude import AttitudeSample
     from ..events import Window
     from ..geometry import pose_from_T, wrap_angle
     from ..pipeline import Pipeline
@@ -97,11 +105,16 @@ def run_hover(altitude_m: float, seed: int, duration_s: float, cfg, camera=None,
     n_after = valid_after = 0
     k = 0
     t_sim = t_pipe = 0.0
+    att = None
+    n_att = 0
     while True:
         a = time.perf_counter()
         out = sim.step()
+        if attitude and out.vio is not None:
+            att = AttitudeSample.from_rotation(out.vio["t_us"], out.vio["T_odom_body"][:3, :3])
         b = time.perf_counter()
-        r = pl.step(Window(k, out.t0_us, out.t1_us, out.events))
+        r = pl.step(Window(k, out.t0_us, out.t1_us, out.events), attitude=att)
+        n_att += int(r.attitude_used)
         t_sim += b - a
         t_pipe += time.perf_counter() - b
         totals.append(r.timings_ms["total"])
@@ -123,7 +136,21 @@ def run_hover(altitude_m: float, seed: int, duration_s: float, cfg, camera=None,
     return {"errors": np.array(errs).reshape(-1, 6), "windows": k, "after_first": n_after,
             "valid_after_first": valid_after, "first_pose_s": None if first is None else
             (first - sim.t_start_us) * 1e-6, "median_ms": float(np.median(totals)) if totals else math.nan,
-            "nan": nan_seen, "sim_s": t_sim, "pipeline_s": t_pipe}
+            "nan": nan_seen, "sim_s": t_sim, "pipeline_s": t_pipe, "attitude_samples": n_att}
+
+
+def _aggregate(results: list[dict]) -> dict:
+    """RMSE / std per axis, valid share and median time over the runs of one altitude."""
+    e = np.concatenate([r["errors"] for r in results]) if results else np.zeros((0, 6))
+    n_after = sum(r["after_first"] for r in results)
+    v_after = sum(r["valid_after_first"] for r in results)
+    med = [r["median_ms"] for r in results]
+    return {"rmse": np.sqrt(np.mean(e ** 2, axis=0)) if len(e) else np.full(6, math.nan),
+            "std": np.std(e, axis=0) if len(e) else np.full(6, math.nan),
+            "valid_pct": 100.0 * v_after / n_after if n_after else 0.0, "n": int(len(e)),
+            "median_ms": float(np.nanmedian(med)) if med else math.nan, "meets": [],
+            "first_pose_s": [r["first_pose_s"] for r in results], "nan": any(r["nan"] for r in results),
+            "attitude_samples": int(sum(r.get("attitude_samples", 0) for r in results))}
 
 
 def _pm(r: float, s: float, digits: int) -> str:
@@ -272,38 +299,46 @@ def run(args):
                     "target = paper / 2", ["alt m", "row", *AXES, "valid %", "ms/win"])
     data = {}
     all_pass = True
+    modes = [False, True] if getattr(args, "attitude", False) else [False]
+    all_aided = True
+    dig = [3, 3, 3, 2, 2, 2]
     for h in args.altitudes:
-        errs, n_after, v_after, med, nan_seen, first = [], 0, 0, [], False, []
-        for seed in seeds:
-            res = run_hover(h, seed, args.duration, cfg, cam, geo, args.settle, overrides)
-            errs.append(res["errors"])
-            n_after += res["after_first"]
-            v_after += res["valid_after_first"]
-            med.append(res["median_ms"])
-            nan_seen |= res["nan"]
-            first.append(res["first_pose_s"])
-        e = np.concatenate(errs) if errs else np.zeros((0, 6))
-        rmse = np.sqrt(np.mean(e ** 2, axis=0)) if len(e) else np.full(6, math.nan)
-        std = np.std(e, axis=0) if len(e) else np.full(6, math.nan)
-        valid = 100.0 * v_after / n_after if n_after else 0.0
         paper = PAPER.get(round(h, 1))
-        dig = [3, 3, 3, 2, 2, 2]
-        tab.add(f"{h:g}", "ours", *[_pm(rmse[i], std[i], dig[i]) for i in range(6)], round(valid, 2),
-                round(float(np.nanmedian(med)), 3))
-        passes = []
-        if paper is not None:
+        target = [p[0] / 2 for p in paper] if paper is not None else None
+        rows = {}
+        for aided in modes:
+            agg = _aggregate([run_hover(h, seed, args.duration, cfg, cam, geo, args.settle, overrides,
+                                        attitude=aided) for seed in seeds])
+            if target is not None:
+                agg["meets"] = [bool(agg["rmse"][i] <= target[i]) for i in range(6)]
+                agg["valid_ok"] = agg["valid_pct"] >= 99.0 or h > 4.0
+            rows[aided] = agg
+            tab.add(f"{h:g}", "aided" if aided else "ours",
+                    *[_pm(agg["rmse"][i], agg["std"][i], dig[i]) for i in range(6)], round(agg["valid_pct"], 2),
+                    round(agg["median_ms"], 3))
+        if target is not None:
             tab.add(f"{h:g}", "paper", *[_pm(p[0], p[1], dig[i]) for i, p in enumerate(paper)], "", "")
-            target = [p[0] / 2 for p in paper]
-            passes = [bool(rmse[i] <= target[i]) for i in range(6)]
-            valid_ok = valid >= 99.0 or h > 4.0
             tab.add(f"{h:g}", "target", *[f"{t:.{dig[i]}f}" for i, t in enumerate(target)], ">= 99" if h <= 4 else "",
                     "")
-            tab.add(f"{h:g}", "meets", *["yes" if p else "NO" for p in passes], "yes" if valid_ok else "NO", "")
-            all_pass &= all(passes) and valid_ok
-        data[f"{h:g}"] = {"rmse": rmse, "std": std, "valid_pct": valid, "n": int(len(e)),
-                          "meets": passes, "first_pose_s": first, "nan": nan_seen}
+            for aided in modes:
+                r = rows[aided]
+                tab.add(f"{h:g}", "meets aided" if aided else "meets", *["yes" if p else "NO" for p in r["meets"]],
+                        "yes" if r["valid_ok"] else "NO", "")
+            all_pass &= all(rows[False]["meets"]) and rows[False]["valid_ok"]
+            if True in rows:
+                all_aided &= all(rows[True]["meets"]) and rows[True]["valid_ok"]
+        d = {k: v for k, v in rows[False].items() if k != "valid_ok"}
+        if True in rows:
+            d["aided"] = {k: v for k, v in rows[True].items() if k != "valid_ok"}
+        data[f"{h:g}"] = d
     rep.data = {"altitudes": data, "duration_s": args.duration, "seeds": seeds, "unseen": bool(args.unseen),
                 "all_targets_met": all_pass}
+    if True in modes:
+        rep.data["all_targets_met_aided"] = all_aided
+        e = cfg.estimation
+        rep.notes.append(f"aided = with the attitude input: the simulated UAV's VIO roll/pitch (30 Hz, 35 ms latency, "
+                         f"0.1 deg noise; not the truth), sigma {e.attitude_sigma_deg:g} deg, max age "
+                         f"{e.attitude_max_age_s:g} s; ours = vision only (the reported default)")
     rep.notes.append(f"{args.duration:g} s per altitude and seed (the paper: 60 s; use --duration 60), seeds "
                      f"{seeds}; errors from {args.settle:g} s after the first valid pose; valid % counts the "
                      "windows with a valid pose after the first acquisition")

@@ -1,0 +1,162 @@
+"""Attitude input: the UAV's own gravity-aligned roll/pitch as an optional EKF measurement.
+
+Far away (4-6 m) the UAV's steady tilt in the wind moves the four rim centres by a few
+hundredths of a pixel, well under their noise: the tilt is not observable from the image
+and the level prior reports about 0 deg. The UAV itself knows its tilt: its autopilot
+(PX4's attitude, MAVLink ``ATTITUDE`` / ``ATTITUDE_QUATERNION``) or its VIO (e.g. a bag's
+``/uav/vio/odom``: roll and pitch are gravity-aligned, the yaw drifts). The UGV knows its
+own tilt (its IMU), which gives gravity in the camera frame.
+
+The measurement is the gravity direction in the UAV body frame,
+``g_body = R_world_body^T (0, 0, -1)``, predicted by the EKF as ``R_cam_body^T g_cam``
+(:func:`~evperiscope.estimation.ekf.gravity_hx_jac`): two degrees of freedom, no yaw.
+
+Here: :class:`AttitudeSample` (one stamped gravity direction), :class:`AttitudeTable`
+(a sorted table, e.g. a bag's odometry topic: 30 Hz x 10 min is 18,000 rows),
+:func:`camera_gravity` and :func:`read_attitude`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..geometry import rot_from_quat_xyzw
+
+GRAVITY_WORLD = np.array([0.0, 0.0, -1.0])
+"""Unit gravity direction in a gravity-aligned frame with +Z up (ENU, the VIO's odom frame)."""
+
+
+def gravity_in(R_up_frame: np.ndarray) -> np.ndarray:
+    """Unit gravity in a frame whose rotation from a gravity-aligned, Z-up frame is ``R_up_frame``."""
+    return np.asarray(R_up_frame, dtype=np.float64).T @ GRAVITY_WORLD
+
+
+def _rot_roll_pitch(roll: float, pitch: float) -> np.ndarray:
+    cr, sr, cp, sp = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch)
+    Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    return Ry @ Rx
+
+
+def camera_gravity(roll_deg: float = 0.0, pitch_deg: float = 0.0) -> np.ndarray:
+    """Gravity in the camera frame of a camera tilted by ``roll_deg`` (about X) then ``pitch_deg`` (about Y).
+
+    0, 0: the camera looks straight up and gravity is ``-Z_cam``. The angles are the ZYX roll and
+    pitch of ``R_level_cam`` (a gravity-aligned frame with +Z up): the UGV IMU's roll/pitch composed
+    with the camera mount.
+    """
+    return gravity_in(_rot_roll_pitch(math.radians(roll_deg), math.radians(pitch_deg)))
+
+
+@dataclass(frozen=True)
+class AttitudeSample:
+    """One stamped attitude measurement of the UAV (and optionally of the camera).
+
+    ``gravity_body``: unit gravity direction in the UAV body frame (FLU). ``gravity_cam``: gravity in
+    the camera frame at that time (the UGV's IMU), or None for the configured camera tilt.
+    """
+
+    t_us: int
+    gravity_body: np.ndarray
+    gravity_cam: np.ndarray | None = None
+
+    @classmethod
+    def from_rotation(cls, t_us: int, R_world_body: np.ndarray, gravity_cam=None) -> "AttitudeSample":
+        """From a gravity-aligned orientation (any yaw: the VIO's drifting odom frame is fine)."""
+        return cls(int(t_us), gravity_in(R_world_body), gravity_cam)
+
+    @classmethod
+    def from_quaternion(cls, t_us: int, q_xyzw, gravity_cam=None) -> "AttitudeSample":
+        """From the body's orientation quaternion (x, y, z, w) in a gravity-aligned ENU/FLU frame."""
+        return cls.from_rotation(t_us, rot_from_quat_xyzw(np.asarray(q_xyzw, dtype=np.float64)), gravity_cam)
+
+    @classmethod
+    def from_mavlink(cls, t_us: int, roll_rad: float, pitch_rad: float, gravity_cam=None) -> "AttitudeSample":
+        """From MAVLink ``ATTITUDE`` roll/pitch (PX4: body FRD in NED).
+
+        FRD/NED to FLU/ENU keeps the roll and flips the pitch (nose up is positive in FRD).
+        """
+        return cls(int(t_us), gravity_in(_rot_roll_pitch(float(roll_rad), -float(pitch_rad))), gravity_cam)
+
+
+class AttitudeTable:
+    """Stamped gravity directions sorted by time; :meth:`nearest` picks the sample for a window."""
+
+    def __init__(self, t_us, gravity_body, gravity_cam=None) -> None:
+        t = np.asarray(t_us, dtype=np.int64).ravel()
+        g = np.asarray(gravity_body, dtype=np.float64).reshape(-1, 3)
+        if g.shape[0] != t.shape[0]:
+            raise InputError(f"attitude table: {t.shape[0]} stamps but {g.shape[0]} gravity vectors")
+        n = np.linalg.norm(g, axis=1)
+        ok = np.isfinite(n) & (n > 0)
+        order = np.argsort(t[ok], kind="stable")
+        self.t_us = t[ok][order]
+        self.gravity_body = (g[ok] / n[ok, None])[order]
+        self.gravity_cam = None if gravity_cam is None else \
+            np.asarray(gravity_cam, dtype=np.float64).reshape(-1, 3)[ok][order]
+
+    @classmethod
+    def from_poses(cls, t_us, T_world_body) -> "AttitudeTable":
+        """From gravity-aligned poses (N, 4, 4) or rotations (N, 3, 3): ``g = R^T (0, 0, -1)``."""
+        T = np.asarray(T_world_body, dtype=np.float64)
+        R = T[:, :3, :3]
+        return cls(t_us, -R[:, 2, :])
+
+    def __len__(self) -> int:
+        return int(self.t_us.shape[0])
+
+    def nearest(self, t_us: int, max_age_us: int) -> AttitudeSample | None:
+        """The sample nearest in time to ``t_us`` (before or after), or None when none is within ``max_age_us``."""
+        ts = self.t_us
+        if ts.shape[0] == 0:
+            return None
+        j = int(np.searchsorted(ts, t_us))
+        best = -1
+        bd = max_age_us + 1
+        for c in (j - 1, j):
+            if 0 <= c < ts.shape[0]:
+                d = abs(int(ts[c]) - int(t_us))
+                if d < bd:
+                    best, bd = c, d
+        if best < 0 or bd > max_age_us:
+            return None
+        gc = None if self.gravity_cam is None else self.gravity_cam[best]
+        return AttitudeSample(int(ts[best]), self.gravity_body[best], gc)
+
+
+def pick_sample(attitude, t_us: int, max_age_us: int) -> AttitudeSample | None:
+    """The sample to use at ``t_us``: a table's nearest, or a single sample when it is recent enough."""
+    if attitude is None:
+        return None
+    if isinstance(attitude, AttitudeSample):
+        return attitude if abs(int(attitude.t_us) - int(t_us)) <= max_age_us else None
+    return attitude.nearest(t_us, max_age_us)
+
+
+def read_attitude(path, topic: str) -> AttitudeTable:
+    """The attitude table of a bag topic (nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped).
+
+    The orientation must be gravity-aligned (an odom / map frame with +Z up; its yaw may drift).
+    One clear :class:`~evperiscope.errors.InputError` when the source is not a ROS 2 bag, the topic is
+    missing or of another type, or it holds no message.
+    """
+    p = Path(path)
+    if not (p.is_dir() or p.suffix.lower() in (".mcap", ".db3")):
+        raise InputError(f"--attitude-topic needs a ROS 2 bag (.mcap, .db3 or a bag folder); {p.name} is not one")
+    try:
+        from ..io.ros2 import read_poses
+    except ImportError as e:  # pragma: no cover - rosbags is a declared dependency
+        raise InputError(f"reading the attitude topic needs the ROS 2 reader: {e}") from None
+    ts, T = read_poses(p, topic)
+    if len(ts) == 0:
+        raise InputError(f"{p.name}: attitude topic {topic} holds no message")
+    return AttitudeTable.from_poses(ts, T)
+
+
+__all__ = ["AttitudeSample", "AttitudeTable", "GRAVITY_WORLD", "camera_gravity", "gravity_in", "pick_sample",
+           "read_attitude"]
