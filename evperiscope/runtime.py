@@ -189,7 +189,10 @@ class Runner:
         with self.source as src:
             info = None
             try:
-                info = src.info()
+                # the time range from the file's summary (no scan of the events before the first window);
+                # sources without quick_info (duck-typed) give their info()
+                quick = getattr(src, "quick_info", None)
+                info = quick() if quick is not None else src.info()
             except Exception:  # noqa: BLE001 - info is optional for the loop
                 info = None
             self.observers.on_start(RunInfo(name=self.name, camera=self.pipeline.camera,

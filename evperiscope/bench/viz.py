@@ -13,7 +13,9 @@ Measured in one run, on the same windows:
 5. where the image cost goes: the decay snapshot on the run loop's thread,
    the JPEG of the decay image, the 1-bit PNG of the mask (per logged window);
 6. the event reader alone (MCAP, the recording's events in Mev/s, with and
-   without its background thread) and its ``info()`` scan;
+   without its background thread), its ``info()`` scan (every event counted:
+   ``evperiscope info``) and ``quick_info()`` (the summary: what ``Runner.run()``
+   and ``evperiscope run`` read before the first window);
 7. map logging (``--map-frames``): depth frames of the ``orchard`` scene
    integrated into a voxel map alone vs with the map layer logging the changed
    tiles, the UAV pose and the depth image into an ``.rrd``.
@@ -94,7 +96,8 @@ def _timed_run(make_source, cam, gt, observers, t_end_us=None) -> tuple[float, d
 
 
 def _reader_rates(path: Path, repeats: int = 2) -> dict:
-    """Mev/s (wall and CPU) of the MCAP reader alone over ``path``, with and without its thread, and of info()."""
+    """Mev/s (wall and CPU) of the MCAP reader alone over ``path``, with and without its thread; info() and
+    quick_info() (each on a freshly opened source, after the reads above: kernels loaded)."""
     from ..io.base import open_source
 
     out: dict = {}
@@ -109,11 +112,12 @@ def _reader_rates(path: Path, repeats: int = 2) -> dict:
             best_w = min(best_w, time.perf_counter() - t0)
             best_c = min(best_c, time.process_time() - c0)
         out[label] = {"events": n, "wall_s": best_w, "cpu_s": best_c}
-    src = open_source(path)
-    t0, c0 = time.perf_counter(), time.process_time()
-    with src:
-        src.info()
-    out["info"] = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
+    for key in ("info", "quick_info"):
+        src = open_source(path)
+        with src:
+            t0, c0 = time.perf_counter(), time.process_time()
+            getattr(src, key)()
+            out[key] = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0}
     return out
 
 
@@ -212,7 +216,7 @@ def run(args):
             return rep
         # warm-up (numba kernels, caches), not timed
         with make_source() as s:
-            info = s.info()
+            info = s.quick_info()
         t_start = info.t_start_us
         duration_s = info.duration_s
         _timed_run(make_source, cam, gt, [], t_end_us=(t_start + 100_000) if t_start is not None else None)
@@ -285,12 +289,14 @@ def run(args):
             for k in ("thread", "no thread"):
                 t4.add(f"McapEventSource ({k})", rd[k]["wall_s"], n_ev / rd[k]["wall_s"] / 1e6,
                        n_ev / rd[k]["cpu_s"] / 1e6)
-            t4.add("info() scan (cached per file once done)", rd["info"]["wall_s"],
+            t4.add("info(): every event counted (evperiscope info)", rd["info"]["wall_s"],
                    n_ev / rd["info"]["wall_s"] / 1e6, n_ev / rd["info"]["cpu_s"] / 1e6)
-            rep.data["reader"] = {k: {**v, "mev_s_wall": n_ev / v["wall_s"] / 1e6, "mev_s_cpu": n_ev / v["cpu_s"] / 1e6}
-                                  for k, v in rd.items()}
-            notes.append("Runner.run() calls source.info() before the first window: the replay figures above include "
-                         "one info() scan of the recording (as `evperiscope run` does)")
+            t4.add("quick_info(): the MCAP summary (Runner, evperiscope run)", rd["quick_info"]["wall_s"], "-", "-")
+            rep.data["reader"] = {k: {**v, "mev_s_wall": n_ev / v["wall_s"] / 1e6,
+                                      "mev_s_cpu": n_ev / max(v["cpu_s"], 1e-9) / 1e6} for k, v in rd.items()}
+            notes.append("Runner.run() reads source.quick_info() before the first window (the MCAP summary and its "
+                         "first / last event chunks, no scan): the replay figures above include it, as "
+                         "`evperiscope run` does; the full info() scan is only `evperiscope info`'s")
         if args.map_frames > 0:
             mp = _map_logging(int(args.map_frames), tmp)
             a, b = mp["integration alone"], mp["+ map layer logging"]

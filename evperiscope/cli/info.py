@@ -3,7 +3,10 @@
 Topics, message types and counts, the number of events (ON / OFF, triggers
 apart), time range, sensor size and event rate. ``--json`` prints the same as
 one JSON object; ``--strict`` turns data warnings (truncation, out-of-sensor
-events, reordering) into an error.
+events, reordering) into an error. Every event is counted (exact figures);
+``--quick`` reads only the file's summary where it has one (MCAP statistics and
+chunk index, a ROS 2 sqlite bag's index): the time range and message counts
+without scanning, the event count an estimate marked as such.
 """
 
 from __future__ import annotations
@@ -23,13 +26,19 @@ def register(sub) -> None:
     p.add_argument("--topic", help="event topic / stream (default: the only one)")
     p.add_argument("--strict", action="store_true", help="treat truncation and other data warnings as errors")
     p.add_argument("--json", action="store_true", help="print a machine-readable JSON object on stdout")
+    p.add_argument("--quick", action="store_true",
+                   help="summary only (MCAP / .db3): time range and message counts without counting every event "
+                        "(event count estimated); other formats are counted as usual")
     p.add_argument("--progress", action="store_true", default=None,
                    help="show a progress bar on stderr (default: only on a terminal)")
     p.set_defaults(func=run)
 
 
-def source_info(path, topic=None, strict=False, progress_bar=False):
-    """The :class:`~evperiscope.io.base.SourceInfo` of a recording (library function behind the command)."""
+def source_info(path, topic=None, strict=False, progress_bar=False, quick=False):
+    """The :class:`~evperiscope.io.base.SourceInfo` of a recording (library function behind the command).
+
+    ``quick``: the source's ``quick_info()`` (summary only where the format has one; ``exact`` False then).
+    """
     from ..errors import DataWarning, InputError
     from ..io.base import open_source
 
@@ -39,7 +48,7 @@ def source_info(path, topic=None, strict=False, progress_bar=False):
             kw = {}
             if "progress_bar" in inspect.signature(src.info).parameters:
                 kw["progress_bar"] = progress_bar
-            inf = src.info(**kw)
+            inf = src.quick_info() if quick else src.info(**kw)
     msgs = [str(w.message) for w in caught if issubclass(w.category, DataWarning)]
     for m in msgs:
         if m not in inf.warnings:
@@ -66,14 +75,20 @@ def render(inf) -> str:
         lines.append(f"event topic  {inf.event_topic}")
     size = f"{inf.width} x {inf.height}" if inf.width and inf.height else "unknown"
     lines.append(f"sensor size  {size} px")
-    lines.append(f"events       {_fmt_int(inf.n_events)}  (ON {_fmt_int(inf.n_on)}, OFF {_fmt_int(inf.n_off)})")
+    if getattr(inf, "exact", True):
+        lines.append(f"events       {_fmt_int(inf.n_events)}  (ON {_fmt_int(inf.n_on)}, OFF {_fmt_int(inf.n_off)})")
+    else:
+        lines.append(f"events       about {_fmt_int(inf.n_events)}  (from the summary, not counted: run without "
+                     "--quick for exact counts)")
     trig = f"triggers     {_fmt_int(inf.n_triggers)}"
     rise, fall = inf.extra.get("trigger_edges_rising"), inf.extra.get("trigger_edges_falling")
     if rise or fall:
         trig += f" pulses  ({_fmt_int(rise + fall)} edges: {_fmt_int(rise)} rising, {_fmt_int(fall)} falling)"
-    lines.append(trig + "  (not counted as events)")
+    if getattr(inf, "exact", True):
+        lines.append(trig + "  (not counted as events)")
     lines.append(f"time range   {_fmt_t(inf.t_start_us)} .. {_fmt_t(inf.t_end_us)}  ({inf.duration_s:.6f} s)")
-    lines.append(f"event rate   {inf.event_rate_hz / 1e6:.3f} Mev/s")
+    lines.append(f"event rate   {'about ' if not getattr(inf, 'exact', True) else ''}"
+                 f"{inf.event_rate_hz / 1e6:.3f} Mev/s")
     if "n_imu" in inf.extra:
         lines.append(f"imu samples  {_fmt_int(inf.extra['n_imu'])}")
     if inf.extra.get("camera"):
@@ -109,7 +124,7 @@ def to_json(inf) -> dict:
 
 def run(args) -> int:
     show = args.progress if args.progress is not None else sys.stderr.isatty()
-    inf = source_info(args.file, topic=args.topic, strict=args.strict, progress_bar=show)
+    inf = source_info(args.file, topic=args.topic, strict=args.strict, progress_bar=show, quick=args.quick)
     for m in inf.warnings:
         print(f"warning: {m}", file=sys.stderr)
     if args.json:

@@ -119,7 +119,7 @@ def main(args) -> int:
     src = open_source(args.source, topic=args.topic)
     with src:
         cam, cam_from = _camera(args, src)
-        info = src.info()
+        info = src.quick_info()  # time range from the file's summary: no scan of the events before the run
     if info.width and info.height and (info.width, info.height) != (cam.width, cam.height):
         if args.calib:
             raise CalibrationError(f"calibration is {cam.width}x{cam.height} but the recording's sensor is "
@@ -150,7 +150,13 @@ def main(args) -> int:
         observers += build_observers(rrd=args.rrd, serve=args.serve, tune=args.tune,
                                      image_every=args.image_every, camera=cam, config=cfg, control=control,
                                      name=Path(args.source).name)
-    print(f"evperiscope run: {Path(args.source).name}: {info.format}, {info.n_events or '?'} events, "
+    if getattr(info, "exact", True):
+        what = f"{info.n_events or '?'} events"
+    else:  # from the summary: the message count is known, the event count only estimated (evperiscope info counts)
+        what = f"{info.extra.get('event_messages', '?')} event messages (about {info.n_events:,} events)"
+    if info.t_start_us is not None and info.t_end_us is not None:
+        what += f" over {info.duration_s:.2f} s"
+    print(f"evperiscope run: {Path(args.source).name}: {info.format}, {what}, "
           f"camera from {cam_from}, {cfg.geometry.n_rotors} rotors"
           + (", ground truth found" if gt is not None else ""), file=sys.stderr)
     runner = Runner(src, pipeline, observers, control=control, realtime=args.realtime or args.tune,

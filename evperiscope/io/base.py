@@ -4,7 +4,12 @@ A source is a context manager over one recording. ``chunks(t_start_us,
 t_end_us)`` streams time-sorted event arrays (``EVENT_DTYPE``) of the
 half-open range, in bounded memory, events outside the sensor dropped and
 counted, out-of-order timestamps repaired by a bounded reorder buffer.
-``info()`` reports sensor size, time range, topics and counts.
+``info()`` reports sensor size, time range, topics and counts (it may scan
+every event). ``quick_info()`` reports what a run needs before its first
+window (sensor size, time range, topics) from the file's own summary when it
+has one, without scanning the events: its ``exact`` is False when the counts
+are estimates (see :class:`SourceInfo`); readers without a cheap summary fall
+back to ``info()``.
 """
 
 from __future__ import annotations
@@ -47,6 +52,10 @@ class SourceInfo:
     topics: list[TopicInfo] = field(default_factory=list)
     extra: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    # True: every event was counted (``info()``). False (``quick_info()`` from a summary): ``n_events`` is an
+    # estimate, ``n_on`` / ``n_off`` are 0 (unknown), the time range comes from the first and last event
+    # messages (exact for a time-sorted stream); ``extra["quick"]`` says how each figure was obtained
+    exact: bool = True
 
     @property
     def duration_s(self) -> float:
@@ -96,6 +105,17 @@ class EventSource(abc.ABC):
     @abc.abstractmethod
     def info(self) -> SourceInfo:
         """Sensor size, time range, topics and counts (may scan the file)."""
+
+    def quick_info(self) -> SourceInfo:
+        """Sensor size, time range and topics without scanning the events when the file has a summary.
+
+        What a run needs before its first window (the time range for ``--start``/``--end``,
+        seeking and progress). The default is :meth:`info` (exact); readers with a cheap
+        summary (MCAP statistics and chunk index, ROS 2 sqlite bags) override it and return
+        ``exact=False`` with an estimated ``n_events``. Falls back to :meth:`info` (with its
+        warnings) when there is no usable summary, e.g. a truncated MCAP.
+        """
+        return self.info()
 
     def camera_info(self):
         """The recording's own calibration (a CameraModel), or None."""

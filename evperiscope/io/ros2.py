@@ -134,6 +134,10 @@ def _chunk_messages(chunk, on_schema, on_channel, data=None) -> list[tuple[int, 
     return out
 
 
+def _ignore(_rec) -> None:
+    pass
+
+
 def _decompress(chunk) -> bytes:
     """The records of an MCAP chunk, decompressed (zstd and lz4 release the GIL)."""
     if chunk.compression == "zstd":
@@ -205,6 +209,7 @@ class _McapFile:
         self.size = path.stat().st_size
         self.truncated: dict | None = None  # {"lost_bytes", "read_bytes", "messages"} once a cut was met
         self._topics: list[TopicInfo] | None = None
+        self._summary = False  # not read yet
         self.valid_end = self._walk_records()
 
     def _walk_records(self) -> int:
@@ -234,14 +239,23 @@ class _McapFile:
                     return self.size
                 pos = end
 
-    def _summary_topics(self) -> list[TopicInfo] | None:
-        from mcap.reader import make_reader
+    def summary(self):
+        """The file's MCAP summary (mcap ``Summary``: statistics, channels, chunk indexes), read once;
+        None when the file is cut or was written without one."""
+        if self._summary is False:
+            self._summary = None
+            if self.valid_end >= self.size:
+                from mcap.reader import make_reader
 
-        try:
-            with open(self.path, "rb") as fh:
-                summary = make_reader(fh).get_summary()
-        except Exception:  # noqa: BLE001 - any failure means: no usable summary, scan instead
-            return None
+                try:
+                    with open(self.path, "rb") as fh:
+                        self._summary = make_reader(fh).get_summary()
+                except Exception:  # noqa: BLE001 - any failure means: no usable summary, scan instead
+                    self._summary = None
+        return self._summary
+
+    def _summary_topics(self) -> list[TopicInfo] | None:
+        summary = self.summary()
         if summary is None or summary.statistics is None or not summary.channels:
             return None
         counts = summary.statistics.channel_message_counts
@@ -350,6 +364,53 @@ class _McapFile:
             self.truncated = {"lost_bytes": int(lost), "read_bytes": int(self.valid_end), "messages": n_msgs,
                               "est_lost_messages": int(round(lost / avg)) if n_msgs else None}
 
+    def event_samples(self, topic: str) -> dict | None:
+        """The first and last chunk's messages of ``topic`` and its message count, from the summary.
+
+        ``{"head": [cdr bytes...], "tail": [...], "n_messages": int}``: the messages of the topic in
+        the chunk that starts first and in the chunk that ends last (by the chunk index's log
+        times), each list in file order; two chunk reads, no scan. None without a usable summary
+        (cut file, no statistics or chunk index).
+        """
+        from io import BytesIO
+
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Chunk
+
+        summary = self.summary()
+        if summary is None or summary.statistics is None or not summary.chunk_indexes:
+            return None
+        ids = {cid for cid, ch in summary.channels.items() if ch.topic == topic}
+        if not ids:
+            return {"head": [], "tail": [], "n_messages": 0}
+        n_msgs = sum(int(summary.statistics.channel_message_counts.get(cid, 0)) for cid in ids)
+        holding = [ci for ci in summary.chunk_indexes if ids & set(ci.message_index_offsets)]
+        if not holding:
+            return None if n_msgs else {"head": [], "tail": [], "n_messages": 0}
+        first = min(holding, key=lambda ci: (ci.message_start_time, ci.chunk_start_offset))
+        last = max(holding, key=lambda ci: (ci.message_end_time, ci.chunk_start_offset))
+
+        share = [0, 0]  # bytes of the topic's messages, uncompressed bytes of the sampled chunks
+
+        def read(ci) -> list[bytes]:
+            with open(self.path, "rb") as fh:
+                fh.seek(ci.chunk_start_offset)
+                rec = fh.read(ci.chunk_length)
+            op, length = _REC.unpack_from(rec, 0)
+            if op != 0x06 or 9 + length > len(rec):
+                raise ValueError("chunk index does not point at a chunk")
+            chunk = Chunk.read(ReadDataStream(BytesIO(rec[9:9 + length])))
+            out = [bytes(d) for cid, _, d in _chunk_messages(chunk, _ignore, _ignore) if cid in ids]
+            share[0] += sum(len(d) for d in out)
+            share[1] += ci.uncompressed_size
+            return out
+
+        head = read(first)
+        tail = head if last is first else read(last)
+        # the topic's bytes over the file: its share of the sampled chunks x every chunk holding it
+        total = sum(ci.uncompressed_size for ci in holding) * share[0] / max(share[1], 1)
+        return {"head": head, "tail": tail, "n_messages": n_msgs, "bytes_total": total}
+
     def _seek_messages(self, topics: set[str] | None, start_ns: int):
         from mcap.reader import make_reader
 
@@ -388,6 +449,32 @@ class _Db3File:
 
     def topics(self) -> list[TopicInfo]:
         return [TopicInfo(c.topic, normalize_type(c.msgtype), int(c.msgcount)) for c in self._reader.connections]
+
+    def event_samples(self, topic: str, k: int = 20) -> dict | None:
+        """The first and last ``k`` messages of ``topic`` (by timestamp) and its message count, through
+        sqlite's timestamp index (two small queries, no scan); None when that is not possible
+        (compressed messages, an unexpected schema)."""
+        import sqlite3
+
+        if getattr(self._reader, "compression_mode", "") not in ("", None, "none"):
+            return None
+        n_msgs = sum(int(c.msgcount) for c in self._reader.connections if c.topic == topic)
+        try:
+            con = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True)
+        except sqlite3.Error:
+            return None
+        try:
+            row = con.execute("SELECT id FROM topics WHERE name = ?", (topic,)).fetchone()
+            if row is None:
+                return {"head": [], "tail": [], "n_messages": 0}
+            q = "SELECT data FROM messages WHERE topic_id = ? ORDER BY timestamp {0}, id {0} LIMIT ?"
+            head = [bytes(r[0]) for r in con.execute(q.format("ASC"), (row[0], int(k)))]
+            tail = [bytes(r[0]) for r in con.execute(q.format("DESC"), (row[0], int(k)))][::-1]
+        except sqlite3.Error:
+            return None
+        finally:
+            con.close()
+        return {"head": head, "tail": tail, "n_messages": n_msgs}
 
     def messages(self, topics: set[str] | None, start_ns: int | None = None) -> Iterator[tuple[str, str, int, bytes]]:
         conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
@@ -447,6 +534,23 @@ class Bag:
                 yield from f.messages(topics, start_ns=start_ns, workers=workers)
             else:
                 yield from f.messages(topics, start_ns=start_ns)
+
+    def event_samples(self, topic: str) -> dict | None:
+        """``{"head", "tail", "n_messages"}`` of ``topic`` over the storage files (head from the first
+        file holding the topic, tail from the last), without a scan; None when a file has no usable
+        summary / index."""
+        parts = []
+        for f in self.files:
+            part = f.event_samples(topic)
+            if part is None:
+                return None
+            parts.append(part)
+        held = [q for q in parts if q["head"] or q["tail"]]
+        out = {"head": held[0]["head"] if held else [], "tail": held[-1]["tail"] if held else [],
+               "n_messages": sum(q["n_messages"] for q in parts)}
+        if all("bytes_total" in q for q in held):
+            out["bytes_total"] = sum(q["bytes_total"] for q in held)
+        return out
 
     def truncation(self) -> dict | None:
         """How much was lost if a storage file was cut (None when intact or not yet read)."""
@@ -548,6 +652,8 @@ class _Ros2EventSource(EventSource):
         # (zstd and the compiled decoder release the GIL: reading overlaps with the consumer's work)
         self.prefetch = bool(prefetch)
         self._info_cache: tuple | None = None  # (file identity, SourceInfo) of the last info() scan
+        self._quick_cache: tuple | None = None  # the same for quick_info()
+        self._sample_encoding: str | None = None
         # decoded messages are gathered into batches of this many events before the reorder buffer
         # (disorder inside one batch is always repaired; across batches within reorder_buffer_us)
         self.batch_events = int(batch_events) if batch_events else max(1, min(200_000, self.chunk_events))
@@ -823,6 +929,108 @@ class _Ros2EventSource(EventSource):
                           warnings=[str(w.message) for w in caught if issubclass(w.category, DataWarning)])
         self._info_cache = (key, info)
         return info
+
+    def quick_info(self) -> SourceInfo:
+        """Sensor size, time range and topics from the bag's summary, without scanning the events.
+
+        MCAP: the statistics (message counts per channel) and the chunk index (the first and the
+        last chunk holding the event topic are read and their event messages decoded); ``.db3``:
+        the message counts and the first / last event messages through sqlite's timestamp index.
+        The time range is exact for a time-sorted stream (first / last event inside the sensor of
+        those messages); ``n_events`` is an estimate (event messages x mean events per sampled
+        message; ``exact`` False, ``n_on`` / ``n_off`` 0). An exact :meth:`info` already computed
+        for these files is returned instead. Without a usable summary (a cut MCAP, compressed
+        .db3 messages) this is :meth:`info`, the full scan, with its warnings.
+        """
+        bag = self._require_open()
+        key = (tuple(_file_identity(f.path) for f in bag.files), self.topic, self.reorder_buffer_us,
+               self.batch_events, self.width, self.height, self.strict)
+        if self._info_cache is not None and self._info_cache[0] == key:
+            return self._info_cache[1]
+        if self._quick_cache is not None and self._quick_cache[0] == key:
+            return self._quick_cache[1]
+        try:
+            sample = bag.event_samples(self.topic)
+            rng = None if sample is None else self._sample_range(sample)
+        except Exception:  # noqa: BLE001 - any sampling failure: the full scan decides (and reports real errors)
+            rng = None
+        if rng is None:  # no usable summary (cut or unindexed MCAP, ...): the full scan, with its warnings
+            info = self.info()
+            info.extra.setdefault("quick", {"n_events": "counted (no usable summary)",
+                                            "time_range": "counted (no usable summary)"})
+            return info
+        t0, t1, n_est, how = rng
+        ev_topic = next(t for t in self.topics if t.name == self.topic)
+        extra = {"message_types": {t.name: t.msgtype for t in self.topics}, "event_messages": ev_topic.count,
+                 "quick": how}
+        info = SourceInfo(path=str(self.path), format=self.format, width=self.width, height=self.height,
+                          t_start_us=t0, t_end_us=None if t1 is None else t1 + 1, n_events=n_est,
+                          event_topic=self.topic,
+                          encoding=self._sample_encoding if self.msgtype == EVENT_PACKET_TYPE else self.msgtype,
+                          topics=[TopicInfo(t.name, t.msgtype, t.count) for t in self.topics], extra=extra,
+                          exact=False)
+        self._quick_cache = (key, info)
+        return info
+
+    def _sample_range(self, sample: dict) -> tuple[int | None, int | None, int, dict] | None:
+        """(first t, last t, estimated events, how) from the sampled head / tail messages; None when the
+        samples hold no event inside the sensor (then only a scan can tell)."""
+        n_msgs = int(sample["n_messages"])
+        if n_msgs == 0:
+            return None, None, 0, {"n_events": "no event message", "time_range": "none"}
+        self._sample_encoding = None
+
+        arrays = self.msgtype in EVENT_ARRAY_TYPES
+
+        def decode(msgs: list[bytes], offset_us: int | None = None) -> tuple[list[int], int | None, int | None,
+                                                                             int | None]:
+            """(events per message, first t, last t, the EVT 3 clock offset used)"""
+            dec = _EventDecoder(self.msgtype)  # in file order: stateful codecs see the packets in sequence
+            dec.evt3_offset_us = offset_us  # an EVT 3 camera clock stays anchored on the first packet
+            counts, lo, hi = [], None, None
+            for data in msgs:
+                if arrays:  # the reader's own compiled decode + clip (no extra kernel to load)
+                    layout = cdr._event_array_layout(data)
+                    ev = empty_events(layout[4])
+                    ev = ev[:cdr.decode_event_array_clipped(data, layout, ev, 0, self.width, self.height)[0]]
+                else:
+                    ev = dec.decode(data)
+                    if self.width and self.height and ev.shape[0]:
+                        ev = clip_to_sensor(ev, self.width, self.height)
+                counts.append(int(ev.shape[0]))
+                if ev.shape[0]:
+                    a, b = int(ev["t"].min()), int(ev["t"].max())
+                    lo = a if lo is None else min(lo, a)
+                    hi = b if hi is None else max(hi, b)
+            self._sample_encoding = self._sample_encoding or dec.encoding
+            return counts, lo, hi, dec.evt3_offset_us
+
+        head_n, t0, _, offset_us = decode(sample["head"])
+        tail_n, _, t1, _ = decode(sample["tail"], offset_us)
+        end_how = "last event of the last event messages"
+        if not arrays and sample["tail"]:
+            # a packet codec's clock can carry state (EVT 3 time-high rollovers) that a decoder started
+            # at the tail does not have: trust the tail decode only near the last packet's header stamp
+            stamp = int(cdr.parse_event_packet(sample["tail"][-1]).header.stamp_us)
+            if t1 is None or abs(t1 - stamp) > 1_000_000:
+                t1, end_how = stamp, "header stamp of the last event packet"
+        if t0 is None or t1 is None or t1 < t0:
+            return None
+        msgs = sample["head"] + (sample["tail"] if sample["tail"] is not sample["head"] else [])
+        counted = head_n + (tail_n if sample["tail"] is not sample["head"] else [])
+        if sample.get("bytes_total"):  # MCAP: events per byte of the sampled messages x the topic's bytes
+            per_byte = sum(counted) / max(sum(len(d) for d in msgs), 1)
+            n_est = int(round(per_byte * sample["bytes_total"]))
+            est = (f"estimate: {sample['bytes_total'] / 1e6:.1f} MB of event messages (chunk index) x "
+                   f"{per_byte:.4f} events per byte ({len(counted)} sampled messages)")
+        else:
+            per_msg = sum(counted) / max(len(counted), 1)
+            n_est = int(round(per_msg * n_msgs))
+            est = (f"estimate: {n_msgs} event messages x {per_msg:.0f} events per message "
+                   f"(mean of {len(counted)} sampled messages)")
+        how = {"n_events": est,
+               "time_range": f"first event of the first event messages (exact when time-sorted) .. {end_how}"}
+        return t0, t1, n_est, how
 
     def _scan_sorted(self, bar) -> tuple[int, int, int | None, int | None] | None:
         """``(n, n_on, first t, last t)`` of an EventArray topic in one pass without the reorder buffer.
