@@ -43,13 +43,14 @@ import time
 import numpy as np
 
 from ..errors import InputError
-from ..mapping.occupancy import MapConfig, VoxelMap
+from ..mapping.occupancy import MapConfig, VoxelMap, depth_points
 from ..mapping.periscope import (REGISTRATIONS, T_UGV_EVCAM, EstimateNoise, ImuAttitude, RelPoseFuser,
                                  TrackingMotion, VioDrift, WindSpec, depthcam_in_world, registration_pose)
 from ..mapping.tracker import PurePursuit
 from ..mapping.ugv import Unicycle
 from ..report import Report
-from ..sim.world import HIT_GRASS, World
+from ..sim.world import (HIT_GRASS, ORCHARD_FIELD_MARGIN_M, ORCHARD_OUTER_ROWS, World, _sdf_box,
+                         _sdf_ellipsoid, _sdf_trunk, orchard_world)
 from ..sim.world_sensors import LIDAR_MODELS, LidarOdometry, UgvLidar, ugv_camera_sensor, uav_depth_sensor
 
 HELP = "orchard mapping: occupied volume of UGV LiDAR / UGV camera / periscope, precision and recall vs truth"
@@ -76,17 +77,92 @@ def add_arguments(p) -> None:
                         "incrementally, the depth frustum, UAV and UGV poses and trajectories")
     p.add_argument("--rrd-map", choices=REGISTRATIONS, default="fixed",
                    help="which periscope registration --rrd records (default fixed)")
+    p.add_argument("--outer-rows", type=int, default=ORCHARD_OUTER_ROWS,
+                   help=f"orchard rows beyond the mapped four on each side (default {ORCHARD_OUTER_ROWS}: the block "
+                        "reaches past the LiDAR's range; 0 = the earlier 4-row block)")
+    p.add_argument("--field-margin", type=float, default=ORCHARD_FIELD_MARGIN_M,
+                   help=f"how far the grass field reaches beyond the mapped block, m (default {ORCHARD_FIELD_MARGIN_M:g};"
+                        " 0 = the field ends at the area of interest, as before)")
 
 
 def lidar_label(name: str) -> str:
     return f"UGV LiDAR ({name})"
 
 
+_OFF = 1 << 20  # voxel-index offset of VoxelSet keys (21 bits per axis: +-100 km at 0.1 m)
+
+
+class VoxelSet:
+    """The voxelized point-cloud map of one method: every voxel (aligned with ``origin``) a return fell in.
+
+    The paper's protocol ("the map constructed by each method is voxelized to 0.1 m"): returns are
+    accumulated, not carved, and nothing is clipped to an area of interest. Sparse (sorted int64 keys),
+    so a 40-100 m LiDAR map costs memory for what it saw only.
+    """
+
+    def __init__(self, origin, voxel_m: float):
+        self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        self.voxel_m = float(voxel_m)
+        self._keys = np.zeros(0, dtype=np.int64)
+        self._pending: list[np.ndarray] = []
+        self._n_pending = 0
+
+    def add(self, pts: np.ndarray) -> None:
+        p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+        if not len(p):
+            return
+        i = np.floor((p - self.origin) / self.voxel_m).astype(np.int64) + _OFF
+        self._pending.append(np.unique((i[:, 0] << 42) | (i[:, 1] << 21) | i[:, 2]))
+        self._n_pending += len(self._pending[-1])
+        if self._n_pending > 4_000_000:
+            self._merge()
+
+    def _merge(self) -> None:
+        if self._pending:
+            self._keys = np.unique(np.concatenate([self._keys] + self._pending))
+            self._pending, self._n_pending = [], 0
+
+    def indices(self) -> np.ndarray:
+        """Voxel indices (N, 3) relative to ``origin`` (may be negative / beyond any dense map)."""
+        self._merge()
+        k = self._keys
+        return np.stack([(k >> 42) - _OFF, ((k >> 21) & ((1 << 21) - 1)) - _OFF, (k & ((1 << 21) - 1)) - _OFF],
+                        axis=1)
+
+    def __len__(self) -> int:
+        self._merge()
+        return len(self._keys)
+
+    def centers(self) -> np.ndarray:
+        return self.origin + (self.indices() + 0.5) * self.voxel_m
+
+
+def solid_sdf(world: World, pts: np.ndarray, grass: bool = True, ground: bool = True,
+              trees: bool = True) -> np.ndarray:
+    """``world.sdf`` for the tests "touches a solid" (<= a voxel's half diagonal): each tree is evaluated only
+    within 0.5 m of its bounding cylinder (elsewhere its distance is > 0.5 m and left at inf), so a
+    128-tree orchard costs what a few trees do. The same "<= half diagonal" answers as ``world.sdf``."""
+    p = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+    d = p[:, 2] - world.ground_z_m if ground else np.full(p.shape[0], np.inf)
+    if trees:
+        for t in world.tree_array:
+            r = max(t[2], t[5]) + 0.5
+            m = (np.abs(p[:, 0] - t[0]) < r) & (np.abs(p[:, 1] - t[1]) < r)
+            if m.any():
+                q = p[m]
+                d[m] = np.minimum(d[m], np.minimum(_sdf_trunk(q, t), _sdf_ellipsoid(q, t)))
+    if grass:
+        for g in world.grass_array:
+            d = np.minimum(d, _sdf_box(p, g))
+    return d
+
+
 def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed_mps: float = 0.8,
                 world: World | None = None, max_steps: int | None = None, lidar_rate_hz: float | None = None,
                 alt_m: float = 1.5, depth_range_m: float = 8.0, occupied_logodds: float = 0.0,
                 stride: int = 2, lidars=("vlp16", "os0-128"), observer=None, observe_map: str = "fixed",
-                ugv_pose: str = "truth") -> dict:
+                ugv_pose: str = "truth", outer_rows: int = ORCHARD_OUTER_ROWS,
+                field_margin_m: float = ORCHARD_FIELD_MARGIN_M) -> dict:
     """Drive the orchard row and build the maps. Returns dict name -> metrics (+ the maps under 'maps').
 
     ``lidars``: :data:`~evperiscope.sim.world_sensors.LIDAR_MODELS` names, each mapped at its own rate
@@ -95,14 +171,19 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
     ``ugv_pose``: the UGV pose every map is registered with: ``truth``, or ``lio`` = the UGV's LiDAR odometry
     (:class:`~evperiscope.sim.world_sensors.LidarOdometry`, 10 Hz, its noise set by the share of the first
     LiDAR's returns that reach structure beyond the grass; the sensors still see from the true pose).
+    ``outer_rows`` / ``field_margin_m``: extent of the default world (:func:`~evperiscope.sim.world.orchard_world`).
+
+    Each method also builds a :class:`VoxelSet` (its returns voxelized, no carving, no clipping: the
+    paper's protocol): ``points_*`` metrics.
     """
     if ugv_pose not in ("truth", "lio"):
         raise InputError(f"ugv_pose must be 'truth' or 'lio', got {ugv_pose!r}")
-    world = world or World.scene("orchard")
+    world = world or orchard_world(0, outer_rows, field_margin_m)
     cfg = MapConfig(voxel_m=voxel_m, max_range_m=depth_range_m, occupied_logodds=occupied_logodds)
     lidar_names = [lidar_label(n) for n in lidars]
     names = lidar_names + ["UGV Camera"] + [f"EVPeriscope ({k})" for k in REGISTRATIONS]
     maps = {n: VoxelMap.around(world.bounds, (-0.3, 5.5), cfg) for n in names}
+    clouds = {n: VoxelSet(maps[n].origin, voxel_m) for n in names}
     sensors = {lidar_label(n): UgvLidar.model(n, seed=seed) for n in lidars}
     ugvcam = ugv_camera_sensor(seed=seed + 1)
     uavcam = uav_depth_sensor(seed=seed + 2)
@@ -149,8 +230,9 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
         # correction from the true UGV pose to the one the maps are registered with
         C = np.eye(4) if lio is None else T_reg @ np.linalg.inv(T_w_ugv)
         for n, (o, e, h, _) in scans.items():
-            maps[n].integrate_rays(C[:3, :3] @ o + C[:3, 3], e @ C[:3, :3].T + C[:3, 3], h,
-                                   max_range_m=sensors[n].max_range_m)
+            e_reg = e @ C[:3, :3].T + C[:3, 3]
+            maps[n].integrate_rays(C[:3, :3] @ o + C[:3, 3], e_reg, h, max_range_m=sensors[n].max_range_m)
+            clouds[n].add(e_reg[h])  # every return is within the LiDAR's range (no-return rays are not hits)
             n_lidar[n] += 1
         T_w_reg = C @ T_w_ugv
         t1 = time.perf_counter()
@@ -158,14 +240,18 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
             n_frames += 1
             d, T_cam = ugvcam.render(world, T_w_ugv)
             maps["UGV Camera"].integrate_depth(d, ugvcam.cam, C @ T_cam, stride=stride)
+            clouds["UGV Camera"].add(_within(depth_points(d, ugvcam.cam, C @ T_cam, stride), C @ T_cam,
+                                             depth_range_m))
             t2 = time.perf_counter()
             T_true_depth = depthcam_in_world(T_w_ugv, T_cb_true)
             d, _ = uavcam.render(world, T_true_depth @ np.linalg.inv(uavcam.T_mount_cam))
             for kind in REGISTRATIONS:
                 T_cb = registration_pose(kind, T_cb_true, T_cb_fused if kind == "fused" else T_cb_est, imu_rp,
                                          alt_m)
-                st = maps[f"EVPeriscope ({kind})"].integrate_depth(d, uavcam.cam, depthcam_in_world(T_w_reg, T_cb),
-                                                                   stride=stride)
+                T_dc = depthcam_in_world(T_w_reg, T_cb)
+                st = maps[f"EVPeriscope ({kind})"].integrate_depth(d, uavcam.cam, T_dc, stride=stride)
+                clouds[f"EVPeriscope ({kind})"].add(_within(depth_points(d, uavcam.cam, T_dc, stride), T_dc,
+                                                            depth_range_m))
                 if observer is not None and kind == observe_map:
                     observer({"t_s": k * dt, "T_world_uav": T_w_ugv @ T_UGV_EVCAM @ T_cb_true,
                               "T_world_ugv": T_w_ugv, "depth": d, "camera": uavcam.cam,
@@ -177,8 +263,8 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
         timings["lidar"] += t1 - t0
         k += 1
     ref = maps[names[0]]
-    truth_occ = world.occupancy_truth(ref.origin, ref.shape, voxel_m)
     half = 0.5 * np.sqrt(3) * voxel_m
+    truth_occ = _surface(world, ref, half, signed=True)
     tree_surface = _surface(world, ref, half, ground=False, grass=False)
     all_surface = _surface(world, ref, half)
     out = {}
@@ -187,7 +273,7 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
         n_occ = int(occ.sum())
         tp = int(np.count_nonzero(occ & truth_occ))
         c = m.occupied_centers()
-        on_tree = world.sdf(c, grass=False, ground=False) <= half
+        on_tree = solid_sdf(world, c, grass=False, ground=False) <= half
         out[n] = {"volume_m3": n_occ * voxel_m ** 3, "occupied_voxels": n_occ,
                   "precision": tp / n_occ if n_occ else float("nan"),
                   "tree_m3": int(on_tree.sum()) * voxel_m ** 3,
@@ -196,8 +282,9 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
                   "crown_top_m3": int(np.count_nonzero(on_tree & (c[:, 2] > _crown_mid(world)))) * voxel_m ** 3,
                   "tree_recall": float(np.count_nonzero(occ & tree_surface) / max(1, tree_surface.sum())),
                   "surface_recall": float(np.count_nonzero(occ & all_surface) / max(1, all_surface.sum()))}
+        out[n].update(_cloud_metrics(world, clouds[n], m, half))
     out["_meta"] = {"frames": n_frames, "lidar_scans": n_lidar, "drive_s": k * dt, "timings_s": timings,
-                    "ugv_pose": ugv_pose,
+                    "ugv_pose": ugv_pose, "n_trees": len(world.trees), "area_of_interest": tuple(world.bounds),
                     "lio_rmse_m": float(np.sqrt(np.mean(np.square(lio_err)))) if lio_err else None,
                     "truth_surface_voxels": int(all_surface.sum()), "tree_surface_voxels": int(tree_surface.sum()),
                     "lidars": {lidar_label(n): {"model": n, "beams": L.n_beams, "columns": L.n_columns,
@@ -206,14 +293,43 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
                                                 "height_m": float(L.T_ugv_lidar[2, 3])}
                                for n, L in zip(lidars, sensors.values())}}
     out["maps"] = maps
+    out["clouds"] = clouds
     return out
+
+
+def _within(pts: np.ndarray, T_world_cam: np.ndarray, max_range_m: float) -> np.ndarray:
+    """The points within ``max_range_m`` of the camera (what the carved map takes as returns)."""
+    return pts[np.linalg.norm(pts - np.asarray(T_world_cam)[:3, 3], axis=1) <= max_range_m]
+
+
+def _cloud_metrics(world: World, cloud: VoxelSet, m: VoxelMap, half: float) -> dict:
+    """Volume / split / precision of a voxelized point-cloud map, whole and inside the area of interest."""
+    vol = m.voxel_m ** 3
+    idx = cloud.indices()
+    if not len(idx):
+        return {"points_m3": 0.0, "points_tree_m3": 0.0, "points_floor_m3": 0.0, "points_precision": float("nan"),
+                "points_aoi_m3": 0.0, "points_aoi_precision": float("nan"), "points_beyond_m3": 0.0,
+                "points_floor_area_m2": 0.0, "points_reach_m": 0.0}
+    c = m.origin + (idx + 0.5) * m.voxel_m
+    solid = solid_sdf(world, c) <= half
+    tree = solid_sdf(world, c, grass=False, ground=False) <= half
+    floor = solid & ~tree
+    aoi = np.all((idx >= 0) & (idx < np.array(m.shape)), axis=1)
+    cols = np.unique(idx[floor][:, :2], axis=0) if floor.any() else np.zeros((0, 2))
+    d_line = np.abs(c[:, 1] - float(np.mean([q[1] for q in world.drive_path]))) if world.drive_path else c[:, 1]
+    return {"points_m3": len(idx) * vol, "points_tree_m3": int(tree.sum()) * vol,
+            "points_floor_m3": int(floor.sum()) * vol, "points_precision": float(solid.mean()),
+            "points_aoi_m3": int(aoi.sum()) * vol,
+            "points_aoi_precision": float(solid[aoi].mean()) if aoi.any() else float("nan"),
+            "points_beyond_m3": int((~aoi).sum()) * vol, "points_floor_area_m2": float(len(cols) * m.voxel_m ** 2),
+            "points_reach_m": float(np.percentile(d_line, 99))}
 
 
 def _floor_area(m: VoxelMap, world: World, on_tree: np.ndarray, half: float) -> float:
     """Ground-plan area (m^2) of the voxel columns holding an occupied floor (grass top / ground) voxel."""
     idx = m.occupied_indices()
     c = m.centers(idx)
-    floor = ~on_tree & (world.sdf(c) <= half)
+    floor = ~on_tree & (solid_sdf(world, c) <= half)
     cols = np.unique(idx[floor][:, :2], axis=0) if floor.any() else np.zeros((0, 2))
     return float(len(cols) * m.voxel_m ** 2)
 
@@ -223,7 +339,10 @@ def _crown_mid(world: World) -> float:
     return float(np.mean(world.tree_array[:, 4])) if len(world.trees) else np.inf
 
 
-def _surface(world: World, m: VoxelMap, half: float, ground: bool = True, grass: bool = True) -> np.ndarray:
+def _surface(world: World, m: VoxelMap, half: float, ground: bool = True, grass: bool = True,
+             signed: bool = False) -> np.ndarray:
+    """Voxels of ``m`` whose centre is within ``half`` of a surface (``signed``: or inside a solid, i.e.
+    ``World.occupancy_truth``)."""
     nx, ny, nz = m.shape
     vs = m.voxel_m
     ys = m.origin[1] + (np.arange(ny) + 0.5) * vs
@@ -233,7 +352,8 @@ def _surface(world: World, m: VoxelMap, half: float, ground: bool = True, grass:
     for i in range(nx):
         x = m.origin[0] + (i + 0.5) * vs
         pts = np.stack([np.full(Y.size, x), Y.ravel(), Z.ravel()], axis=1)
-        out[i] = (np.abs(world.sdf(pts, grass=grass, ground=ground)) <= half).reshape(ny, nz)
+        d = solid_sdf(world, pts, grass=grass, ground=ground)
+        out[i] = ((d if signed else np.abs(d)) <= half).reshape(ny, nz)
     return out
 
 
@@ -257,11 +377,12 @@ def run(args) -> Report:
         res = run_orchard(seed=args.seed, rate_hz=args.rate, voxel_m=args.voxel, speed_mps=args.speed,
                           lidar_rate_hz=args.lidar_rate, stride=args.stride, lidars=lidars,
                           observer=feed.observer if feed else None, observe_map=args.rrd_map,
-                          ugv_pose=args.ugv_pose)
+                          ugv_pose=args.ugv_pose, outer_rows=args.outer_rows, field_margin_m=args.field_margin)
     finally:
         if feed is not None:
             feed.close()
     res.pop("maps")
+    res.pop("clouds")
     meta = res.pop("_meta")
     rep = Report(f"evperiscope eval mapping: orchard row, {args.voxel:g} m voxels")
     t = rep.table("Volume mapped (the paper's table) and accuracy against the true world",
@@ -273,6 +394,17 @@ def run(args) -> Report:
                              ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
         t.add(n, r["volume_m3"], paper, r["tree_m3"], r["crown_top_m3"], r["floor_m3"], r["floor_area_m2"],
               r["precision"], r["tree_recall"], r["surface_recall"])
+    t2 = rep.table("Voxelized returns (the paper's protocol: each method's registered returns voxelized at 0.1 m, "
+                   "no carving, no area clipping)",
+                   ["method", "volume_m3", "paper_m3", "tree_m3", "floor_m3", "floor_area_m2", "precision",
+                    "in_area_m3", "in_area_precision", "beyond_area_m3", "reach_99pct_m"])
+    for n in [lidar_label(x) for x in lidars] + list(ORDER):
+        r = res[n]
+        paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
+                             ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
+        t2.add(n, r["points_m3"], paper, r["points_tree_m3"], r["points_floor_m3"], r["points_floor_area_m2"],
+               r["points_precision"], r["points_aoi_m3"], r["points_aoi_precision"], r["points_beyond_m3"],
+               r["points_reach_m"])
     cam = res["UGV Camera"]["volume_m3"]
     ratios = {k: res[f"EVPeriscope ({k})"]["volume_m3"] / cam if cam else float("nan")
               for k in ("fixed", "estimated", "fused")}
@@ -284,6 +416,9 @@ def run(args) -> Report:
         rep.notes.append(f"{n}: {L['beams']} channels over +-{L['vfov_half_deg']:g} deg, {L['columns']} per turn, "
                          f"{L['max_range_m']:g} m, {L['rate_hz']:g} Hz, {L['height_m']:.2f} m above the ground "
                          f"({meta['lidar_scans'][n]} sweeps)")
+    rep.notes.append(f"world: orchard block of {meta['n_trees']} trees ({args.outer_rows} rows beyond the mapped four on "
+                     f"each side), grass field {args.field_margin:g} m beyond the area of interest "
+                     f"{meta['area_of_interest']} (the carved maps cover that area only)")
     rep.notes.append("tree_m3 = occupied voxels touching a trunk or crown (crown_top_m3: those above the crown "
                      "centres); floor_m3 = touching only the grass top / ground, over floor_area_m2 of ground plan; "
                      "volume - tree - floor = false positives")

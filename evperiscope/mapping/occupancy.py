@@ -199,6 +199,21 @@ class VoxelMap:
         return IntegrationStats(e.shape[0], int(n_cast), occ, free, bool(overflow))
 
 
+def depth_points(depth: np.ndarray, cam, T_world_cam: np.ndarray, stride: int = 1) -> np.ndarray:
+    """World points (N, 3) of the valid pixels of a depth image (every ``stride``-th pixel in u and v).
+
+    The same points :meth:`VoxelMap.integrate_depth` integrates (for point-cloud maps without carving).
+    """
+    from ..sim.world import camera_rays  # pure numpy helper, no simulator state
+
+    depth = np.asarray(depth)
+    if depth.shape != (cam.height, cam.width):
+        raise InputError(f"depth image is {depth.shape}, camera is {cam.height}x{cam.width}")
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    return _unproject(np.ascontiguousarray(depth, dtype=np.float32), camera_rays(cam), T[:3, :3].copy(),
+                      T[:3, 3].copy(), int(stride))
+
+
 @njit(cache=True)
 def _unproject(depth, rays, R, t, stride):
     """World points of the valid pixels of a depth image (every ``stride``-th pixel in each direction)."""

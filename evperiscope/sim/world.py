@@ -13,7 +13,8 @@ while a camera above it sees the grass top. The draw is a deterministic hash of
 
 Scenes (:meth:`World.scene`):
 
-* ``orchard``: a row of trees beside the UGV's drive line (mapping experiment).
+* ``orchard``: rows of trees beside the UGV's drive line in a grass field (mapping experiment;
+  :func:`orchard_world` sets how far the block and the field extend).
 * ``foliage``: a field of tall grass with a tree between the UGV and a waypoint
   behind it (localization-under-occlusion loop and closed-loop navigation).
 """
@@ -217,10 +218,23 @@ class World:
 
 # ---------------------------------------------------------------- scenes
 
-def _orchard(seed: int) -> World:
-    """Four rows of trees 6 m apart along +x; the UGV drives between the two middle rows (y = -3, +3).
+ORCHARD_OUTER_ROWS = 6
+"""Rows of the orchard block beyond the mapped four on each side (6 m apart: out to 45 m from the drive line)."""
+ORCHARD_FIELD_MARGIN_M = 45.0
+"""How far the grass field reaches beyond the mapped block (m)."""
 
-    The orchard floor is unmown grass, 0.5 m tall (a sparse medium: mean free path 0.25 m).
+
+def _orchard(seed: int, outer_rows: int = ORCHARD_OUTER_ROWS,
+             field_margin_m: float = ORCHARD_FIELD_MARGIN_M) -> World:
+    """An orchard block with rows 6 m apart along +x; the UGV drives between the rows at y = -3 and +3.
+
+    ``bounds`` (the area of interest every dense map covers) holds the four middle rows (y = -9..9).
+    The block goes on beyond them: ``outer_rows`` more rows each side (default 6, out to +-45 m: past the
+    40 m reach of the OS0-128, so no sensor sees an edge of the block sideways), and the orchard floor,
+    unmown grass 0.5 m tall (a sparse medium: mean free path 0.25 m), reaches ``field_margin_m`` beyond the
+    area of interest (default 45 m). ``outer_rows=0, field_margin_m=0`` is the earlier 4-row block whose
+    field ended at the area of interest. The four middle rows are the same for any ``outer_rows``
+    (they draw their seed jitter first).
     """
     rng = np.random.default_rng(seed)
     trees = []
@@ -231,10 +245,28 @@ def _orchard(seed: int) -> World:
             trees.append(Tree(x_m=2.0 + 4.0 * i + jx + (1.0 if row % 2 else 0.0), y_m=y + jy,
                               trunk_radius_m=0.15 + 0.02 * k, trunk_height_m=1.6,
                               crown_center_z_m=2.9 + 0.2 * (k - 1), crown_radius_m=1.4, crown_half_height_m=1.2))
-    grass = (GrassPatch(-4.0, 37.0, -12.0, 12.0, height_m=0.5, density_per_m=4.0),)
+    for j in range(1, int(outer_rows) + 1):
+        for row, y in ((-j, -9.0 - 6.0 * j), (3 + j, 9.0 + 6.0 * j)):  # same alternation of the x offset
+            for i in range(8):
+                jx, jy = (rng.uniform(-0.3, 0.3, 2) if seed else (0.0, 0.0))
+                k = (i * 7 + row * 3) % 3
+                trees.append(Tree(x_m=2.0 + 4.0 * i + jx + (1.0 if row % 2 else 0.0), y_m=y + jy,
+                                  trunk_radius_m=0.15 + 0.02 * k, trunk_height_m=1.6,
+                                  crown_center_z_m=2.9 + 0.2 * (k - 1), crown_radius_m=1.4,
+                                  crown_half_height_m=1.2))
+    m = float(field_margin_m)
+    grass = (GrassPatch(-4.0 - m, 37.0 + m, -12.0 - m, 12.0 + m, height_m=0.5, density_per_m=4.0),)
     return World(trees=tuple(trees), grass=grass, bounds=(-4.0, 37.0, -12.0, 12.0), name="orchard",
                  ugv_start=(-2.0, 0.0, 0.0), waypoint=None,
                  drive_path=((-2.0, 0.0), (33.0, 0.0)))
+
+
+def orchard_world(seed: int = 0, outer_rows: int = ORCHARD_OUTER_ROWS,
+                  field_margin_m: float = ORCHARD_FIELD_MARGIN_M) -> World:
+    """The ``orchard`` scene with a chosen extent (see :func:`_orchard`); ``World.scene("orchard")`` = defaults."""
+    if outer_rows < 0 or not field_margin_m >= 0:
+        raise InputError(f"outer_rows and field_margin_m must be >= 0, got {outer_rows}, {field_margin_m}")
+    return _orchard(seed, int(outer_rows), float(field_margin_m))
 
 
 def _foliage(seed: int) -> World:
