@@ -356,17 +356,51 @@ def gravity_hx_jac(x: np.ndarray, g_cam: np.ndarray, age_s: float = 0.0) -> tupl
     ``age_s`` > 0: the sample is that much older than the state; it is compared with the attitude
     of that time, ``Theta' = Theta - age_s * omega`` (latency compensation through the EKF's rates).
     """
-    x = np.asarray(x, dtype=np.float64).ravel()
-    g = np.asarray(g_cam, dtype=np.float64).ravel()
-    a = float(age_s)
+    return _gravity_h_jac(np.ascontiguousarray(x, dtype=np.float64).ravel(),
+                          np.ascontiguousarray(g_cam, dtype=np.float64).ravel(), float(age_s))
+
+
+@njit(cache=True, nogil=True)
+def _gravity_h_jac(x, g, a):
     R, dr, dp, dy = _rot_and_derivs(x[3] - a * x[9], x[4] - a * x[10], x[5] - a * x[11])
-    h = (R.T @ g)[:2]
+    h = np.zeros(2)
     H = np.zeros((2, 12))
-    for j, D in enumerate((dr, dp, dy)):
-        d = (D.T @ g)[:2]
-        H[:, 3 + j] = d
-        H[:, 9 + j] = -a * d
+    for i in range(2):
+        h[i] = R[0, i] * g[0] + R[1, i] * g[1] + R[2, i] * g[2]
+        for j in range(3):
+            D = dr if j == 0 else (dp if j == 1 else dy)
+            d = D[0, i] * g[0] + D[1, i] * g[1] + D[2, i] * g[2]
+            H[i, 3 + j] = d
+            H[i, 9 + j] = -a * d
     return h, H
+
+
+@njit(cache=True, nogil=True)
+def _gravity_update(x, P, z, g, var, a, gate):
+    """In place: the attitude-input update (see :func:`gravity_hx_jac`); False when gated out."""
+    h, H = _gravity_h_jac(x, g, a)
+    y = np.empty(2)
+    y[0] = z[0] - h[0]
+    y[1] = z[1] - h[1]
+    HP = H @ P
+    s00 = var
+    s01 = 0.0
+    s11 = var
+    for j in range(12):
+        s00 += HP[0, j] * H[0, j]
+        s01 += HP[0, j] * H[1, j]
+        s11 += HP[1, j] * H[1, j]
+    det = s00 * s11 - s01 * s01
+    if not (det > 0.0):
+        return False
+    d2 = (s11 * y[0] * y[0] - 2.0 * s01 * y[0] * y[1] + s00 * y[1] * y[1]) / det
+    if not np.isfinite(d2) or (gate > 0.0 and d2 > gate):
+        return False
+    r = np.full(2, var)
+    _update(x, P, y, H, r)
+    for i in range(3, 6):
+        x[i] = (x[i] + np.pi) % (2 * np.pi) - np.pi
+    return True
 
 
 def state_from_T(T: np.ndarray) -> np.ndarray:
@@ -525,6 +559,9 @@ class PoseEKF:
         if not (np.isfinite(n) and n > 0 and sigma_rad > 0):
             return False
         z = g[:2] / n
+        if self.compiled:
+            return bool(_gravity_update(self.kf.x, self.kf.P, z, np.asarray(g_cam, dtype=np.float64).ravel(),
+                                        float(sigma_rad) ** 2, float(age_s), float(gate_chi2)))
         h, H = gravity_hx_jac(self.kf.x, g_cam, age_s)
         y = z - h
         r = np.full(2, float(sigma_rad) ** 2)
@@ -532,12 +569,9 @@ class PoseEKF:
         d2 = float(y @ np.linalg.solve(S, y))
         if not np.isfinite(d2) or (gate_chi2 > 0 and d2 > gate_chi2):
             return False
-        if self.compiled:
-            _update(self.kf.x, self.kf.P, y, H, r)
-        else:
-            self.kf.update(z, lambda x: gravity_hx_jac(x, g_cam, age_s)[1],
-                           lambda x: gravity_hx_jac(x, g_cam, age_s)[0], R=np.diag(r))
-            self.kf.x = np.asarray(self.kf.x, dtype=np.float64).ravel()
+        self.kf.update(z, lambda x: gravity_hx_jac(x, g_cam, age_s)[1],
+                       lambda x: gravity_hx_jac(x, g_cam, age_s)[0], R=np.diag(r))
+        self.kf.x = np.asarray(self.kf.x, dtype=np.float64).ravel()
         self.kf.x[3:6] = wrap_angle(self.kf.x[3:6])
         return True
 
