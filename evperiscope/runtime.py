@@ -168,7 +168,7 @@ class Runner:
     def __init__(self, source, pipeline, observers: list[Observer] | None = None,
                  control: RunControl | None = None, realtime: bool = False, t_start_us: int | None = None,
                  t_end_us: int | None = None, ground_truth=None, name: str | None = None,
-                 progress: bool = False) -> None:
+                 progress: bool = False, attitude=None) -> None:
         self.source = source
         self.pipeline = pipeline
         self.observers = ObserverGroup(list(observers or []))
@@ -179,6 +179,8 @@ class Runner:
         self.ground_truth = ground_truth
         self.name = name or str(getattr(source, "path", "run"))
         self.progress = progress
+        self.attitude = attitude
+        """Optional attitude input handed to every ``pipeline.step`` (an AttitudeTable: estimation/attitude.py)."""
 
     def _log(self, t_us: int, level: str, text: str) -> None:
         self.observers.on_log(t_us, level, text)
@@ -270,7 +272,7 @@ class Runner:
                         time.sleep(min(target - now, 1.0))
                     elif now - target > 0.5:
                         pace_wall0, pace_t0 = now, win.t1_us  # far behind: re-anchor instead of racing
-            res = pl.step(win)
+            res = pl.step(win) if self.attitude is None else pl.step(win, attitude=self.attitude)
             if last_state is not None and res.track_state != last_state:
                 self._log(win.t1_us, "warn" if res.track_state in ("lost", "coasting") else "info",
                           f"track {last_state} -> {res.track_state}")

@@ -19,6 +19,9 @@ def register(sub) -> None:
     p.add_argument("--export-tum", metavar="OUT.txt", help="write the estimated T_cam_body trajectory (TUM format)")
     p.add_argument("--export-centroids", metavar="OUT.csv",
                    help="write the detected centroids per window (t_s, u0, v0, u1, v1, ...; nan where missing)")
+    p.add_argument("--attitude-topic", metavar="TOPIC",
+                   help="the UAV's gravity-aligned attitude in the bag (nav_msgs/Odometry or PoseStamped, e.g. "
+                        "/uav/vio/odom): fused into the EKF's roll/pitch (estimation.attitude_sigma_deg)")
     p.add_argument("--rotors", type=int, help="number of rotors = k of k-means (1 or 2: detection only)")
     p.add_argument("--detect-only", action="store_true", help="detection and tracking only, no pose")
     p.add_argument("--start", type=float, metavar="S", help="start this many seconds into the recording")
@@ -138,6 +141,11 @@ def main(args) -> int:
         t_end = int(t0 + args.end * 1e6)
     if t_start is not None and t_end is not None and t_end <= t_start:
         raise InputError(f"--end ({args.end} s) must come after --start ({args.start} s)")
+    attitude = None
+    if args.attitude_topic:
+        from ..estimation.attitude import read_attitude
+
+        attitude = read_attitude(args.source, args.attitude_topic)
     gt = read_ground_truth(args.source) if Path(args.source).suffix.lower() in (".mcap", ".db3") \
         or Path(args.source).is_dir() else None
     control = RunControl()
@@ -158,11 +166,13 @@ def main(args) -> int:
         what += f" over {info.duration_s:.2f} s"
     print(f"evperiscope run: {Path(args.source).name}: {info.format}, {what}, "
           f"camera from {cam_from}, {cfg.geometry.n_rotors} rotors"
-          + (", ground truth found" if gt is not None else ""), file=sys.stderr)
+          + (", ground truth found" if gt is not None else "")
+          + (f", attitude input {args.attitude_topic} ({len(attitude)} samples)" if attitude is not None else ""),
+          file=sys.stderr)
     runner = Runner(src, pipeline, observers, control=control, realtime=args.realtime or args.tune,
                     t_start_us=t_start,
                     t_end_us=t_end, ground_truth=gt, name=Path(args.source).name,
-                    progress=not args.no_progress and sys.stderr.isatty())
+                    progress=not args.no_progress and sys.stderr.isatty(), attitude=attitude)
     summary = runner.run()
     med = summary["median_ms"]
     print(f"{summary['windows']} windows, {summary['events']} events, valid pose in "
