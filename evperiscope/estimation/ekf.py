@@ -16,6 +16,11 @@ filterpy's Python update); ``compiled=False`` calls filterpy's own
 
 Process noise follows the field values per 5 ms step and is scaled with the
 measured dt.
+
+Optional second measurement (:meth:`PoseEKF.update_gravity`): the UAV's own
+gravity-aligned attitude (autopilot / VIO), as the gravity direction in the
+body frame predicted by ``R_cam_body^T g_cam`` (:func:`gravity_hx_jac`; see
+:mod:`evperiscope.estimation.attitude`).
 """
 
 from __future__ import annotations
