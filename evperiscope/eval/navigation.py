@@ -29,8 +29,8 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import euler_zyx_from_rot
 from ..mapping.navigator import Navigator, ugv_pose_in_map
-from ..mapping.periscope import (T_UGV_EVCAM, EstimateNoise, ImuAttitude, TrackingMotion, VioDrift, WindSpec,
-                                 registration_pose)
+from ..mapping.periscope import (T_UGV_EVCAM, EstimateNoise, ImuAttitude, TrackingMotion, VioDrift, VioMapFrame,
+                                 WindSpec, registration_pose)
 from ..mapping.ugv import UgvParams, Unicycle
 from ..report import Report
 from ..sim.world import World
@@ -39,6 +39,10 @@ from ..sim.world_sensors import T_BODY_DEPTHCAM, uav_depth_sensor
 HELP = "closed-loop navigation through foliage: success rate, path length, time, tracking RMSE over seeded runs"
 
 MPH = 0.44704
+LOCALIZATIONS = ("fused", "periscope")
+"""UGV pose for the planner and the goal test: ``fused`` (the periscope pose + the UGV's wheel odometry and gyro
+in :class:`~evperiscope.mapping.localization.UgvPoseFilter`), ``periscope`` (the UAV VIO through the relative
+pose alone, as before)."""
 
 
 def add_arguments(p) -> None:
@@ -59,6 +63,10 @@ def add_arguments(p) -> None:
     p.add_argument("--gains", choices=("field", "wind", "gust"), default="gust",
                    help="the UAV controller's gain preset in the closed loop (default gust: the preset that meets "
                         "the control targets in 10-15 mph wind; field = the original node's gains)")
+    p.add_argument("--localization", choices=LOCALIZATIONS, default="fused",
+                   help="closed loop: the UGV pose of the planner and the goal test: fused (the periscope pose "
+                        "and the UGV's wheel odometry + gyro in an EKF; default) or periscope (the UAV VIO "
+                        "through the relative pose alone)")
     p.add_argument("--no-feedforward", action="store_true",
                    help="closed loop: UAV controller without the UGV-velocity feed-forward (PID only)")
     p.add_argument("--uav-model", action="store_true",
@@ -153,19 +161,36 @@ class ClosedLoopDriver:
 
     def __init__(self, sim_world, relpose: str = "estimated", depth_rate_hz: float = 5.0,
                  max_speed_mps: float = 0.35, map_feed=None, control=None, hold_s: float = 0.5,
-                 ugv_radius_m: float | None = None, settle_s: float = 3.0):
+                 ugv_radius_m: float | None = None, settle_s: float = 3.0, localization: str = "fused",
+                 odometry_seed: int = 0, max_yaw_accel_radps2: float | None = 0.5):
+        from ..mapping.localization import UgvPoseFilter
         from ..mapping.primitives import PrimitiveConfig
+        from ..mapping.ugv import WheelOdometry
 
+        if localization not in LOCALIZATIONS:
+            raise InputError(f"unknown UGV localization {localization!r}; choose from {', '.join(LOCALIZATIONS)}")
         self.world = sim_world
         self.relpose = relpose
+        self.localization = localization
+        fused = localization == "fused"
+        # fused: the smooth filtered pose meets a tight tolerance; the closest approach ends a pass beside it
         self.nav = Navigator(sim_world.bounds, sim_world.waypoint,
-                             primitive_config=PrimitiveConfig(max_speed_mps=max_speed_mps))
+                             primitive_config=PrimitiveConfig(max_speed_mps=max_speed_mps),
+                             goal_tolerance_m=0.05 if fused else 0.1, pass_tolerance_m=0.15 if fused else None)
+        self.goal_map = np.asarray(sim_world.waypoint, dtype=np.float64)
+        self.odometry = WheelOdometry(seed=odometry_seed) if fused else None
+        self.filter = UgvPoseFilter() if fused else None
+        self.max_yaw_accel = max_yaw_accel_radps2
         self.depth_period_us = int(1e6 / depth_rate_hz)
         self._next_depth_us = 0
         self._next_cmd_us = 0
+        self._map_frame = VioMapFrame()
         self._T_map_uav = None
-        self._T_world_odom = None
-        self._cmd = (0.0, 0.0)
+        self._cmd = (0.0, 0.0)  # the tracker's command (20 Hz)
+        self._out = (0.0, 0.0)  # what the UGV is sent (200 Hz; the yaw rate slew-limited)
+        self._t_odo_us = None
+        self.pose_raw = None  # the periscope's own UGV pose (UAV VIO through the relative pose)
+        self.pose_goal = None  # the pose the goal test used
         self.t0_us = None
         self.reached_t_us = None
         self.pose = None
@@ -182,6 +207,7 @@ class ClosedLoopDriver:
         self.n_depth = 0
         self.t_last_us = None
         self._stats = None
+        self.est_error_at_goal_m = None  # scoring only: |pose the goal test used - truth| when reached
 
     def __call__(self, frame):
         self._stats = None
@@ -213,20 +239,18 @@ class ClosedLoopDriver:
         ex = frame.extra or {}
         t_us = int(frame.window.t1_us)
         self.t_last_us = t_us
-        vio = ex.get("vio")
-        if vio is not None:
-            T_ob = np.asarray(vio["T_odom_body"])
-            if self._T_world_odom is None:
-                # anchor the map at the first VIO pose: the UAV's known pose over the dock at the start
-                self._T_world_odom = np.asarray(ex["T_world_uav"]) @ np.linalg.inv(T_ob)
-            self._T_map_uav = self._T_world_odom @ T_ob
+        # the map frame: the UAV's VIO, anchored at its known pose over the dock at the start
+        self._T_map_uav = self._map_frame.update(ex)
         self.ugv_xy.append(np.asarray(ex["T_world_ugv"])[:2, 3].copy())
         self._score(frame, t_us)
         if self.control is not None and (self.collided or (
                 self.reached_t_us is not None and t_us - self.reached_t_us >= self.hold_us)):
             self.control.stop()
         if frame.mission_state != "tracking" or self._T_map_uav is None:
-            return (0.0, 0.0) if self.t0_us is not None else None
+            if self.t0_us is not None:
+                self._out = (0.0, 0.0)
+                return self._out
+            return None
         if self.t0_us is None:
             self.t0_us = t_us
         d = ex.get("depth")
@@ -234,9 +258,14 @@ class ClosedLoopDriver:
             self._next_depth_us = t_us + self.depth_period_us
             self._stats = self.nav.add_depth(d.image, d.cam, self._T_map_uav @ T_BODY_DEPTHCAM)
             self.n_depth += 1
-        if t_us < self._next_cmd_us:
-            return self._cmd
-        self._next_cmd_us = t_us + 50_000
+        if t_us >= self._next_cmd_us:
+            self._next_cmd_us = t_us + 50_000
+            self._tick(frame, t_us)
+        return self._smoothed(t_us)
+
+    def _tick(self, frame, t_us: int) -> None:
+        """20 Hz: localize (periscope pose; fused with the UGV's odometry), goal test, tracker command."""
+        ex = frame.extra or {}
         est = getattr(frame.result, "T_cam_body", None)
         # roll/pitch from the UAV's gravity-aligned VIO attitude (Table I: the event camera's are its weakest axes)
         rp = euler_zyx_from_rot(self._T_map_uav[:3, :3])[:2]
@@ -244,14 +273,43 @@ class ClosedLoopDriver:
             T_cb = registration_pose("estimated", None, np.asarray(est), rp)
         else:
             T_cb = registration_pose("fixed", None, None, rp)
-        self.pose = ugv_pose_in_map(self._T_map_uav, T_cb)
+        self.pose_raw = ugv_pose_in_map(self._T_map_uav, T_cb)
+        if self.filter is not None:
+            # the UGV's wheel odometry + gyro (a sensor model fed the simulator's UGV pose) predicts, the
+            # periscope pose corrects; the planner works in the map (drifted with the VIO, like the pose it
+            # sees), the goal test on the pose with the estimated VIO drift removed
+            T_wu = np.asarray(ex["T_world_ugv"])
+            dt = 0.0 if self._t_odo_us is None else (t_us - self._t_odo_us) * 1e-6
+            d = self.odometry.update((T_wu[0, 3], T_wu[1, 3], np.arctan2(T_wu[1, 0], T_wu[0, 0])), dt)
+            self._t_odo_us = t_us
+            self.filter.predict(d, dt)
+            self.filter.update(self.pose_raw)
+            self.pose = self.filter.map_pose
+            self.nav.goal = self.goal_map + self.filter.bias[:2]
+            self.pose_goal = self.filter.pose
+        else:
+            self.pose = self.pose_goal = self.pose_raw
         if self.reached_t_us is not None or self.nav.reached(self.pose):
-            self.reached_t_us = self.reached_t_us or t_us
+            if self.reached_t_us is None:
+                self.reached_t_us = t_us
+                T_wu = np.asarray(ex["T_world_ugv"])
+                self.est_error_at_goal_m = float(np.hypot(self.pose_goal[0] - T_wu[0, 3],
+                                                          self.pose_goal[1] - T_wu[1, 3]))
             self._cmd = (0.0, 0.0)
         else:
             c = self.nav.command((t_us - self.t0_us) * 1e-6, self.pose, self._cmd[0])
             self._cmd = (c.v_mps, c.omega_radps)
-        return self._cmd
+
+    def _smoothed(self, t_us: int) -> tuple[float, float]:
+        """The command sent this window: the tracker's speed, its yaw rate slew-limited (``max_yaw_accel``)
+        so the UAV above, fed this as feed-forward, is not asked for yaw-rate steps it can only lag."""
+        v, w = self._cmd
+        if self.max_yaw_accel is not None:
+            dw = self.max_yaw_accel * 0.005  # per 5 ms window
+            w0 = self._out[1]
+            w = float(np.clip(w, w0 - dw, w0 + dw))
+        self._out = (float(v), float(w))
+        return self._out
 
     def metrics(self) -> dict:
         """Scores of the run so far (see the class docstring)."""
@@ -268,7 +326,9 @@ class ClosedLoopDriver:
             "uav_tracking_rmse_xyz_m": np.sqrt(np.mean(e ** 2, axis=0)).tolist() if len(e) else [float("nan")] * 3,
             "uav_tracking_mean_xyz_m": e.mean(axis=0).tolist() if len(e) else [float("nan")] * 3,
             "uav_yaw_rmse_deg": float(np.degrees(np.sqrt(np.mean(ey ** 2)))) if ey.size else float("nan"),
-            "tracking_samples": int(len(e)), "depth_frames": self.n_depth,
+            "tracking_samples": int(len(e)), "depth_frames": self.n_depth, "localization": self.localization,
+            "est_error_at_goal_m": self.est_error_at_goal_m,
+            "filter_rejected": self.filter.n_rejected if self.filter is not None else None,
             "ugv_tracking_rmse_m": (float(np.sqrt(np.mean(np.square(self.nav.tracking_errors))))
                                     if self.nav.tracking_errors else float("nan")),
         }
@@ -276,7 +336,7 @@ class ClosedLoopDriver:
 
 def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "estimated",
                     rrd: str | None = None, depth_rate_hz: float = 5.0, hold_s: float = 0.5,
-                    feedforward: bool = True, gains: str = "gust") -> dict:
+                    feedforward: bool = True, gains: str = "gust", localization: str = "fused") -> dict:
     """One seeded ``foliage`` run of the full loop; returns its metrics (JSON-serialisable).
 
     Simulator (events, wind 10-15 mph, depth, VIO) + pipeline + mission (control's ``fly``) +
@@ -286,6 +346,7 @@ def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "est
     ``fly(ugv_feedforward=True)``); False = PID only (the UAV lags the moving UGV).
     ``gains``: the controller's gain preset (control's ``with_gains``: field / wind / gust; default gust, the
     preset that meets the control issue's tracking targets in 10-15 mph wind).
+    ``localization``: the UGV pose of the planner and the goal test (:data:`LOCALIZATIONS`; default fused).
     ``rrd``: record the run (pipeline entities, map tiles, UAV / UGV trajectories, depth frustum, plans) there.
     """
     import time
@@ -302,7 +363,7 @@ def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "est
         observers, feed = [RerunObserver(rrd, image_every=10)], ClosedLoopMapFeed()
     control = RunControl()
     drv = ClosedLoopDriver(world, relpose=relpose, depth_rate_hz=depth_rate_hz, map_feed=feed, control=control,
-                           hold_s=hold_s)
+                           hold_s=hold_s, localization=localization, odometry_seed=seed * 11 + 6)
     wind = float(np.random.default_rng(seed).uniform(10, 15)) * MPH
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
@@ -348,8 +409,11 @@ def _jsonable(o):
 
 
 def _run_key(r: dict) -> tuple:
-    gains = r.get("gains", "field") if r.get("mode") == "closed-loop" else None  # earlier records: field gains
-    return (r.get("mode"), r.get("relpose"), r.get("seed"), r.get("duration_s"), r.get("feedforward", True), gains)
+    cl = r.get("mode") == "closed-loop"
+    gains = r.get("gains", "field") if cl else None  # earlier records: field gains
+    loc = r.get("localization", "periscope") if cl else None  # earlier records: the periscope pose alone
+    return (r.get("mode"), r.get("relpose"), r.get("seed"), r.get("duration_s"), r.get("feedforward", True), gains,
+            loc)
 
 
 def _load_jsonl(path) -> dict:
@@ -397,11 +461,11 @@ def _uav_model_job(kw: dict) -> dict:
 
 def run_many(seeds, mode: str = "closed-loop", relpose: str = "estimated", duration_s: float = 75.0,
              depth_rate_hz: float = 5.0, jobs: int = 1, jsonl: str | None = None, rrd: str | None = None,
-             progress=None, feedforward: bool = True, gains: str = "gust") -> list[dict]:
+             progress=None, feedforward: bool = True, gains: str = "gust", localization: str = "fused") -> list[dict]:
     """Run seeds (closed loop or UAV model) in ``jobs`` worker processes; results in seed order.
 
     ``jsonl``: every finished run is appended there as one JSON line; runs already in the file with the same
-    mode, relpose, seed, duration, feed-forward and gains are read back instead of re-run (resume).
+    mode, relpose, seed, duration, feed-forward, gains and localization are read back instead of re-run (resume).
     ``rrd`` records the first seed (a fresh run even when the file has it). ``progress(run_dict)`` is called
     as each run finishes.
     """
@@ -417,14 +481,16 @@ def run_many(seeds, mode: str = "closed-loop", relpose: str = "estimated", durat
     todo = []
     for i, s in enumerate(seeds):
         cl = mode == "closed-loop"
-        key = (mode, relpose, s, duration_s, bool(feedforward) if cl else True, gains if cl else None)
+        key = (mode, relpose, s, duration_s, bool(feedforward) if cl else True, gains if cl else None,
+               localization if cl else None)
         if key in done and not (rrd and i == 0):
             results[s] = done[key] | {"resumed": True}
             continue
         if mode == "closed-loop":
             todo.append((s, _closed_loop_job, {"seed": s, "duration_s": duration_s, "relpose": relpose,
                                                "depth_rate_hz": depth_rate_hz, "feedforward": feedforward,
-                                               "gains": gains, "rrd": rrd if i == 0 else None}))
+                                               "gains": gains, "localization": localization,
+                                               "rrd": rrd if i == 0 else None}))
         else:
             todo.append((s, _uav_model_job, {"seed": s, "relpose": relpose, "depth_rate_hz": depth_rate_hz,
                                              "timeout_s": duration_s}))
@@ -475,14 +541,16 @@ def _closed_loop_report(args, runs) -> Report:
     rep = Report(f"evperiscope eval navigation: {len(runs)} seeded foliage runs, full closed loop "
                  f"(relpose {runs[0]['relpose'] if runs else '?'}, UGV feed-forward "
                  f"{'on' if (runs[0].get('feedforward', True) if runs else True) else 'off'}, UAV gains "
-                 f"{runs[0].get('gains', 'field') if runs else '?'})")
+                 f"{runs[0].get('gains', 'field') if runs else '?'}, UGV localization "
+                 f"{runs[0].get('localization', 'periscope') if runs else '?'})")
     t = rep.table("Runs (event simulator + pipeline + mission/PID at 200 Hz + map/A*/primitives/tracker)",
-                  ["seed", "success", "final_err_m", "path_m", "nav_time_s", "uav_pos_rmse_m", "uav_yaw_rmse_deg",
-                   "uav_mean_x_m", "wind_mph", "cpu_s", "realtime_factor"])
+                  ["seed", "success", "final_err_m", "est_err_at_goal_m", "path_m", "nav_time_s", "uav_pos_rmse_m",
+                   "uav_yaw_rmse_deg", "uav_mean_x_m", "wind_mph", "cpu_s", "realtime_factor"])
     for r in runs:
         t.add(r["seed"], "yes" if r["success"] else ("COLLISION " + str(r.get("collision")) if r["collided"] else
                                                      ("no" if r.get("reached") else "timeout")),
-              _fmt(r["final_error_m"]), _fmt(r["path_length_m"]), _fmt(r["nav_time_s"]),
+              _fmt(r["final_error_m"]), _fmt(r.get("est_error_at_goal_m")), _fmt(r["path_length_m"]),
+              _fmt(r["nav_time_s"]),
               _fmt(r["uav_tracking_rmse_m"]), _fmt(r["uav_yaw_rmse_deg"]),
               _fmt((r.get("uav_tracking_mean_xyz_m") or [None])[0]), _fmt(r.get("wind_mph")), _fmt(r.get("cpu_s")),
               _fmt(r.get("realtime_factor")))
@@ -519,7 +587,8 @@ def run(args) -> Report:
                   f"cpu {_fmt(r.get('cpu_s')):.0f} s", file=sys.stderr, flush=True)
 
         runs = run_many(seeds, "closed-loop", relpose, timeout, args.depth_rate, jobs=args.jobs, jsonl=args.jsonl,
-                        rrd=args.rrd, progress=progress, feedforward=not args.no_feedforward, gains=args.gains)
+                        rrd=args.rrd, progress=progress, feedforward=not args.no_feedforward, gains=args.gains,
+                        localization=args.localization)
         return _closed_loop_report(args, runs)
     if args.rrd:
         runs = []

@@ -37,7 +37,7 @@ class Navigator:
     def __init__(self, bounds_xy, goal_xy, z_range=(-0.3, 4.0), map_config: MapConfig | None = None,
                  grid_config: GridConfig | None = None, primitive_config: PrimitiveConfig | None = None,
                  params: UgvParams | None = None, grid_period_s: float = 1.0, plan_period_s: float = 0.5,
-                 goal_tolerance_m: float = 0.1):
+                 goal_tolerance_m: float = 0.1, pass_tolerance_m: float | None = None):
         self.map = VoxelMap.around(bounds_xy, z_range, map_config or MapConfig(max_range_m=10.0, pixel_stride=2))
         self.grid_config = grid_config or GridConfig()
         self.params = params or UgvParams()
@@ -47,6 +47,7 @@ class Navigator:
         self.grid_period_s = grid_period_s
         self.plan_period_s = plan_period_s
         self.goal_tolerance_m = goal_tolerance_m
+        self.pass_tolerance_m = pass_tolerance_m
         self.grid: Grid2D | None = None
         self.path: np.ndarray | None = None
         self.trajectory = None
@@ -63,7 +64,16 @@ class Navigator:
         return st
 
     def reached(self, pose) -> bool:
-        return bool(np.hypot(*(self.goal - np.asarray(pose)[:2])) < self.goal_tolerance_m)
+        """Within ``goal_tolerance_m`` of the goal; or, with ``pass_tolerance_m``, within that and the goal
+        abeam or behind (a unicycle driving on only moves away from it: the closest approach)."""
+        pose = np.asarray(pose, dtype=np.float64)
+        d = self.goal - pose[:2]
+        dist = float(np.hypot(*d))
+        if dist < self.goal_tolerance_m:
+            return True
+        if self.pass_tolerance_m is None or dist >= self.pass_tolerance_m or pose.shape[0] < 3:
+            return False
+        return bool(np.cos(pose[2]) * d[0] + np.sin(pose[2]) * d[1] <= 0.0)
 
     def _replan_grid(self, pose) -> None:
         t0 = time.perf_counter()

@@ -47,6 +47,29 @@ def ugv_from_uav(T_world_uav: np.ndarray, T_cam_body: np.ndarray) -> np.ndarray:
     return np.asarray(T_world_uav) @ invert_T(T_UGV_EVCAM @ np.asarray(T_cam_body))
 
 
+class VioMapFrame:
+    """The map frame of a closed loop: the UAV's VIO odom frame, anchored in the world at the first VIO pose.
+
+    The first VIO sample is taken with the UAV at its known start pose (over the dock on the UGV), so
+    ``T_world_odom = T_world_uav(start) inv(T_odom_body(start))``; afterwards ``T_map_uav = T_world_odom
+    T_odom_body`` (the VIO's drift included). :meth:`update` takes a fly-loop frame's ``extra`` dict and returns
+    the latest ``T_map_uav`` (None before the first VIO sample).
+    """
+
+    def __init__(self):
+        self.T_world_odom: np.ndarray | None = None
+        self.T_map_uav: np.ndarray | None = None
+
+    def update(self, extra: dict) -> np.ndarray | None:
+        vio = extra.get("vio")
+        if vio is not None:
+            T_ob = np.asarray(vio["T_odom_body"])
+            if self.T_world_odom is None:
+                self.T_world_odom = np.asarray(extra["T_world_uav"]) @ np.linalg.inv(T_ob)
+            self.T_map_uav = self.T_world_odom @ T_ob
+        return self.T_map_uav
+
+
 class _OU:
     """Vector Ornstein-Uhlenbeck process with stationary std ``sigma`` and time constant ``tau_s``."""
 

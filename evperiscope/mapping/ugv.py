@@ -73,3 +73,48 @@ class Unicycle:
     @property
     def T_world_ugv(self) -> np.ndarray:
         return make_T(rot_z(self.yaw), (self.x, self.y, 0.0))
+
+
+class WheelOdometry:
+    """The UGV's own dead reckoning: wheel (or leg) odometry for the distance, a MEMS gyro for the heading.
+
+    A sensor model: fed the true base pose at its rate (:meth:`update`), it returns the measured planar
+    increment ``(dx_body_m, dy_body_m, dyaw_rad)`` since the previous call, in the previous body frame, with
+
+    * a per-run scale error of the distance (``scale_sigma``: effective wheel radius / slip in the grass),
+    * slip noise growing with the distance (``slip_m_per_sqrt_m`` along, ``skid_m_per_sqrt_m`` across),
+    * gyro yaw: a per-run residual bias (``gyro_bias_dps``, after the usual standstill bias calibration)
+      plus angle random walk (``gyro_arw_deg_per_sqrt_s``).
+
+    Defaults are those of a wheeled ground robot in tall grass (a few % of the distance, well below the
+    UGV camera VIO's failures and the LiDAR odometry's random walk under grass).
+    """
+
+    def __init__(self, scale_sigma: float = 0.02, slip_m_per_sqrt_m: float = 0.01, skid_m_per_sqrt_m: float = 0.01,
+                 gyro_bias_dps: float = 0.005, gyro_arw_deg_per_sqrt_s: float = 0.01, seed: int = 0):
+        self._rng = np.random.default_rng(seed)
+        self.scale = 1.0 + scale_sigma * float(self._rng.standard_normal())
+        self.gyro_bias_radps = math.radians(gyro_bias_dps) * float(self._rng.standard_normal())
+        self.slip = float(slip_m_per_sqrt_m)
+        self.skid = float(skid_m_per_sqrt_m)
+        self.arw = math.radians(gyro_arw_deg_per_sqrt_s)
+        self._prev = None
+
+    def update(self, pose_true, dt_s: float) -> tuple[float, float, float]:
+        """True (x, y, yaw) now and the time since the previous call; returns the measured increment."""
+        x, y, yaw = (float(v) for v in pose_true)
+        if self._prev is None:
+            self._prev = (x, y, yaw)
+            return 0.0, 0.0, 0.0
+        px, py, pyaw = self._prev
+        self._prev = (x, y, yaw)
+        c, s = math.cos(pyaw), math.sin(pyaw)
+        dxb = c * (x - px) + s * (y - py)
+        dyb = -s * (x - px) + c * (y - py)
+        dyaw = math.remainder(yaw - pyaw, 2 * math.pi)
+        ds = math.hypot(dxb, dyb)
+        n = self._rng.standard_normal(3)
+        dt = max(float(dt_s), 0.0)
+        return (dxb * self.scale + self.slip * math.sqrt(ds) * float(n[0]),
+                dyb + self.skid * math.sqrt(ds) * float(n[1]),
+                dyaw + self.gyro_bias_radps * dt + self.arw * math.sqrt(dt) * float(n[2]))
