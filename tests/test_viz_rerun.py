@@ -334,6 +334,49 @@ def test_view_command(tmp_path, monkeypatch, capsys):
     assert not srv.running
 
 
+def _port_open(port: int) -> bool:
+    import socket
+
+    with socket.socket() as sk:
+        sk.settimeout(0.5)
+        return sk.connect_ex(("127.0.0.1", port)) == 0
+
+
+def test_view_web_stopped_by_sigterm_leaves_no_server(tmp_path):
+    """`kill` / `timeout` on `evperiscope view --web` stops the native server too (no orphan)."""
+    import re
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    cam = default_camera()
+    path = tmp_path / "k.rrd"
+    obs = RerunObserver(path)
+    obs.on_start(RunInfo("k", cam, Config()))
+    for f in synthetic_frames(3, cam):
+        obs.on_window(f)
+    obs.close()
+    proc = subprocess.Popen([sys.executable, "-m", "evperiscope", "view", str(path), "--web"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, text=True)
+    try:
+        line = proc.stdout.readline()
+        m = re.search(r"http://127\.0\.0\.1:(\d+)/", line)
+        assert m, line
+        port = int(m.group(1))
+        assert _port_open(port)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) != 0
+        deadline = time.monotonic() + 10
+        while _port_open(port) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not _port_open(port), "the rerun web viewer outlived `evperiscope view` after SIGTERM"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def test_closed_loop_extras_target_ugv_and_voxels(tmp_path):
     from dataclasses import dataclass
 

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 from ..errors import InputError
-from .server import RerunWebServer, ViewerError, rerun_binary
+from .server import RerunWebServer, ViewerError, exit_cleanly_on_signals, rerun_binary
 
 RRD_MAGIC = (b"RRF2", b"RRF0", b"RRIS")
 
@@ -68,6 +68,7 @@ def open_recording(path: str | Path, *, web: bool = False, web_port: int = 0, gr
         if not has_display():
             raise ViewerError(f"no display found (DISPLAY / WAYLAND_DISPLAY unset) to open the native viewer; "
                               f"use: evperiscope view {path} --web  (serves it on http://127.0.0.1 and prints the URL)")
+        exit_cleanly_on_signals()
         proc = subprocess.Popen([rerun_binary(), *files], start_new_session=True)
         try:
             return proc.wait()

@@ -6,7 +6,10 @@ no host argument, so EVPeriscope runs the ``rerun`` binary with
 (its assets are embedded in the binary: no internet needed). The binary is
 started directly (not through the ``rerun`` console script, which would be
 a second process) in its own process group, and :meth:`RerunWebServer.stop`
-kills that whole group, so nothing is orphaned.
+kills that whole group, so nothing is orphaned: also when the Python process
+is ended by SIGTERM / SIGHUP (``kill``, ``timeout``, a closed terminal), which
+:func:`exit_cleanly_on_signals` turns into ``SystemExit`` so that ``finally``
+blocks and ``atexit`` run (the default action would leave the viewer running).
 """
 
 from __future__ import annotations
@@ -46,6 +49,23 @@ def rerun_binary() -> str:
     raise ViewerError("the rerun viewer binary was not found (is rerun-sdk installed?)")
 
 
+def _raise_exit(signum, _frame) -> None:
+    raise SystemExit(128 + signum)
+
+
+def exit_cleanly_on_signals() -> None:
+    """SIGTERM and SIGHUP raise ``SystemExit`` in the main thread (only where their handler is the
+    default one, and only when called from the main thread), so the servers started here are stopped."""
+    import threading as _th
+
+    if _th.current_thread() is not _th.main_thread():
+        return
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None and signal.getsignal(sig) == signal.SIG_DFL:
+            signal.signal(sig, _raise_exit)
+
+
 def viewer_url(web_port: int, grpc_port: int, host: str = LOOPBACK) -> str:
     """The web viewer page that connects to the gRPC proxy."""
     proxy = f"rerun+http://{host}:{grpc_port}/proxy"
@@ -79,6 +99,7 @@ class RerunWebServer:
                "--web-viewer-port", str(self._req[1]), "--server-memory-limit", self.memory_limit,
                "--cors-allow-origin", f"http://{self.host}:*", *self.files]
         env = dict(os.environ, RUST_LOG=os.environ.get("RUST_LOG", "info"), NO_COLOR="1")
+        exit_cleanly_on_signals()
         self.proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
                                      stderr=subprocess.STDOUT, env=env, start_new_session=True, text=True,
                                      errors="replace")
