@@ -310,3 +310,80 @@ def test_session_tune_prints_url_and_stops_the_panel(tmp_path):
         build_observers(tune=True, config=Config(), control=None, hold=False, stream=out)
     with pytest.raises(EVPeriscopeError):
         build_observers(rrd=tmp_path / "x.rrd", image_every=0, hold=False, stream=out)
+
+
+def _uuid_by_label(browser: Browser, label: str, kind: str | None = None, timeout_s: float = 20.0) -> str:
+    """The uuid of a GUI element as a browser learns it: from the panel's own messages."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        with browser._lock:
+            for m in browser.received:
+                if (m.get("props") or {}).get("label") == label and (kind is None or m["type"] == kind):
+                    return m["uuid"]
+        time.sleep(0.05)
+    raise AssertionError(f"the panel never showed an element labelled {label!r}")
+
+
+def test_cli_run_tune_paused_end_to_end(tmp_path):
+    """`evperiscope run REC --tune --paused --rrd`: a browser refuses / applies tau, steps, seeks, saves;
+    the recording shows the change on the pipeline's timelines and the run continues with it."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from evperiscope.io.base import open_source
+    from evperiscope.viz import paths as P
+    from test_viz_rerun import read_entities
+
+    rec = Path(__file__).resolve().parents[1] / "recordings" / "hover-2m_0.2s.mcap"
+    rrd, toml = tmp_path / "t.rrd", tmp_path / "tuned.toml"
+    with open_source(rec) as src:
+        t0 = src.quick_info().t_start_us
+    proc = subprocess.Popen([sys.executable, "-m", "evperiscope", "run", str(rec), "--tune", "--paused", "--rrd",
+                             str(rrd), "--image-every", "4", "--no-progress"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(proc.stderr), daemon=True)
+    reader.start()
+    browser = None
+    try:
+        wait_for(lambda: any("tuning panel at" in ln for ln in lines), 60, "the panel URL")
+        port = int(re.search(r"tuning panel at http://127\.0\.0\.1:(\d+)/", "".join(lines)).group(1))
+        browser = Browser(port)
+        tau = _uuid_by_label(browser, "tau (ms)")
+        pause = _uuid_by_label(browser, "Resume", "GuiButtonMessage")  # started paused
+        msg_texts = lambda: " ".join(str(m) for m in browser.received)  # noqa: E731
+        browser.set_value(tau, -1.0)
+        wait_for(lambda: "below its minimum" in msg_texts(), what="the refusal in the browser")
+        browser.set_value(tau, 8.0)
+        wait_for(lambda: "tau_ms: 20.0 -> 8.0" in msg_texts(), what="the accepted change")
+        browser.send(GuiUpdateMessage(_uuid_by_label(browser, "Single step", "GuiButtonMessage"), {"value": True}))
+        wait_for(lambda: "window 0," in msg_texts(), what="one stepped window")
+        browser.set_value(_uuid_by_label(browser, "seek to (s from start)"), 0.1)
+        browser.send(GuiUpdateMessage(_uuid_by_label(browser, "Seek", "GuiButtonMessage"), {"value": True}))
+        browser.set_value(_uuid_by_label(browser, "file"), str(toml))
+        time.sleep(0.3)  # text updates are applied in order before the click
+        browser.send(GuiUpdateMessage(_uuid_by_label(browser, "Save config", "GuiButtonMessage"), {"value": True}))
+        wait_for(toml.is_file, what="the saved config")
+        browser.send(GuiUpdateMessage(pause, {"value": True}))  # resume: the run goes to the end
+        assert proc.wait(timeout=90) == 0, "".join(lines)
+    finally:
+        if browser is not None:
+            browser.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(5)
+    assert load_config(toml).perception.tau_ms == 8.0
+    summary = [ln for ln in lines if " windows, " in ln][-1]
+    assert summary.startswith("21 windows")  # 1 stepped + 20 after the seek to 0.1 s of 0.2 s
+    ents = read_entities(rrd)
+    rows = ents[P.LOG_TUNING]["rows"]
+    applied = [r for r in rows if r["TextLog:text"][0] == "config: perception.tau_ms 20 -> 8"]
+    request = [r for r in rows if r["TextLog:text"][0].startswith("tuning panel request: perception.tau_ms")]
+    # made while paused before the first window: both at the recording's start, on both timelines
+    assert applied and applied[0]["t"] == t0 * 1000 and applied[0]["window"] == 0
+    assert request and request[0]["t"] == t0 * 1000 and request[0]["window"] == 0
+    assert [r["Scalars:scalars"][0] for r in ents[f"{P.TUNING}/perception/tau_ms"]["rows"]] == [20.0, 8.0]
+    assert any(r["TextLog:text"][0].startswith("seek to") for r in ents[P.LOG_RUN]["rows"])

@@ -31,6 +31,8 @@ def register(sub) -> None:
     p.add_argument("--rrd", metavar="FILE", help="write a Rerun recording")
     p.add_argument("--serve", action="store_true", help="serve a live Rerun viewer (127.0.0.1)")
     p.add_argument("--tune", action="store_true", help="open the viser tuning panel (127.0.0.1)")
+    p.add_argument("--paused", action="store_true",
+                   help="with --tune: start paused before the first window (Resume / Single step in the panel)")
     p.add_argument("--image-every", type=int, default=None, metavar="N",
                    help="log the decay image and mask every N windows (viewers)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -148,7 +150,9 @@ def main(args) -> int:
         attitude = read_attitude(args.source, args.attitude_topic)
     gt = read_ground_truth(args.source) if Path(args.source).suffix.lower() in (".mcap", ".db3") \
         or Path(args.source).is_dir() else None
-    control = RunControl()
+    if args.paused and not args.tune:
+        raise InputError("--paused needs --tune (the panel's Resume and Single step buttons)")
+    control = RunControl(paused=args.paused)
     observers = []
     if args.export_tum or args.export_centroids:
         observers.append(_Exporter(args.export_tum, args.export_centroids, cfg.geometry.n_rotors))

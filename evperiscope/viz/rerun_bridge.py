@@ -517,6 +517,11 @@ class RerunObserver(Observer):
                 self.geometry = info.config.geometry
             if self.name is None and info.name:
                 self.rec.send_recording_name(info.name)
+            src = getattr(info, "source", None)
+            if self._n == 0 and getattr(src, "t_start_us", None) is not None:
+                # lines logged before the first window (a change made while paused at the start)
+                # go to the recording's start, not to t = 0
+                self._last_t_us = int(src.t_start_us)
             self._log_static(info)
 
     def _log_static(self, info: RunInfo) -> None:
@@ -843,7 +848,8 @@ class RerunObserver(Observer):
         lvl = {"info": "INFO", "warn": "WARN", "warning": "WARN", "error": "ERROR", "debug": "DEBUG"}.get(
             str(level).lower(), str(level).upper())
         with self._lock:
-            self._set_time(self._last_t_us if t_us is None else int(t_us))
+            # both timelines, set here: the time of a thread (a GUI callback's) is its own
+            self._set_time(self._last_t_us if t_us is None else int(t_us), self._last_window)
             self.rec.log(entity, rr.TextLog(str(text), level=lvl))
 
     def on_config(self, t_us: int, config: Any, changed: dict[str, Any]) -> None:
@@ -852,7 +858,7 @@ class RerunObserver(Observer):
         if not diff:
             diff = _normalize_changed(changed)
         with self._lock:
-            self._set_time(int(t_us))
+            self._set_time(int(t_us), self._last_window)  # the window before the change (0 at the start)
             if diff:
                 text = "config: " + ", ".join(f"{k} {_fmt(o)} -> {_fmt(n)}" for k, (o, n) in diff.items())
             else:
@@ -864,9 +870,9 @@ class RerunObserver(Observer):
                 path = f"{P.TUNING}/{key.replace('.', '/')}"
                 if self.config is not None and old is not None and isinstance(old, (int, float)):
                     # one point just before the change so the series shows a step
-                    self._set_time(max(int(t_us) - 1, 0))
+                    self._set_time(max(int(t_us) - 1, 0), self._last_window)
                     self.rec.log(path, rr.Scalars(float(old)))
-                    self._set_time(int(t_us))
+                    self._set_time(int(t_us), self._last_window)
                 self.rec.log(path, rr.Scalars(float(new)))
             if config is not None:
                 self.config = config

@@ -19,6 +19,9 @@ touches the pipeline directly.
 
 from __future__ import annotations
 
+import contextlib
+import io
+import sys
 import threading
 import time
 from pathlib import Path
@@ -94,7 +97,11 @@ class TuningPanel(Observer):
         self.messages: list[str] = []
         self.refused: list[str] = []
         try:
-            self.server = viser.ViserServer(host=host, port=int(port), label="EVPeriscope tuning", verbose=verbose)
+            # viser prints a banner box on stdout whatever ``verbose`` says; the command line prints
+            # its own one-line URL on stderr, so stdout stays clean unless asked
+            with contextlib.redirect_stdout(sys.stdout if verbose else io.StringIO()):
+                self.server = viser.ViserServer(host=host, port=int(port), label="EVPeriscope tuning",
+                                                verbose=verbose)
         except OSError as exc:
             raise PanelError(f"cannot start the tuning panel on {host}:{port} ({exc.strerror or exc})") from None
         self.host = host
@@ -120,11 +127,14 @@ class TuningPanel(Observer):
         ic = self.server.initial_camera
         ic.position, ic.look_at, ic.up = (0.0, 0.0, 0.95), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0)
         gui.add_markdown("**EVPeriscope** live tuning: changes apply between two windows.")
-        self._status = gui.add_markdown("waiting for the first window")
+        self._status = gui.add_markdown(
+            "paused before the first window: **Resume** or **Single step**"
+            if getattr(self.control, "paused", False) else "waiting for the first window")
         self._msg = gui.add_markdown("&nbsp;")
 
         with gui.add_folder("Playback"):
-            self._pause = gui.add_button("Pause", hint="pause / resume the run loop")
+            paused = bool(getattr(self.control, "paused", False))
+            self._pause = gui.add_button("Resume" if paused else "Pause", hint="pause / resume the run loop")
             self._step = gui.add_button("Single step", hint="process exactly one window (while paused)")
             self._speed = gui.add_number("speed (x real time)", float(getattr(self.control, "speed", 1.0)),
                                          step=0.25, hint="replay speed when pacing to real time; 0 = as fast as possible")
@@ -282,8 +292,11 @@ class TuningPanel(Observer):
         if src is not None and getattr(src, "t_start_us", None) is not None:
             self._t_first_us = int(src.t_start_us)
             if getattr(src, "t_end_us", None) is not None:
+                # from the file's summary (quick_info): exact for a time-sorted stream
                 self._seek_s.hint = f"recording length {(src.t_end_us - src.t_start_us) * 1e-6:.2f} s"
-        self._status.content = f"run: **{info.name}**"
+        self._status.content = f"run: **{info.name}**" + (
+            ", paused before the first window: **Resume** or **Single step**"
+            if self._window == 0 and self._t_us is None and self.control.paused else "")
 
     def on_window(self, frame: Frame) -> None:
         r = frame.result
