@@ -56,6 +56,22 @@ def test_decay_jpeg_reuses_buffers_and_matches_the_plain_encoder():
     assert enc.encode(None) is None
 
 
+def test_grey_decay_jpeg_is_the_square_root_scaled_u8():
+    from evperiscope.viz.imaging import _SQRT_LUT
+
+    rng = np.random.default_rng(8)
+    grey = DecayJpeg(jpeg_quality=90, colormap=False)
+    for src in _snapshots(rng, 6):
+        u8 = decay_u8_from(src)
+        img = grey.image(src)
+        assert img.ndim == 2  # one channel
+        np.testing.assert_array_equal(img, _SQRT_LUT[u8])
+        back = cv2.imdecode(np.frombuffer(grey.encode(src), np.uint8), cv2.IMREAD_UNCHANGED)
+        assert back.ndim == 2 and np.abs(back.astype(int) - img).mean() < 3.0
+    # the scaling is the colormap's: grey level i is where inferno's ramp puts level i
+    assert _SQRT_LUT[0] == 0 and _SQRT_LUT[255] == 255 and _SQRT_LUT[64] == 128
+
+
 def test_decay_source_prefers_a_cheap_capture_and_scans_later():
     from evperiscope.viz.imaging import decay_source
 

@@ -196,6 +196,23 @@ def test_text_logs_and_tuning(synthetic_rrd):
     assert len(vox["Boxes3D:centers"]) == 3 and np.allclose(vox["Boxes3D:half_sizes"], [[0.05, 0.05, 0.05]])
 
 
+def test_decay_colour_at_decimated_rates_grey_at_full_rate(tmp_path):
+    cam = default_camera()
+    frames = list(synthetic_frames(4, cam, seed=5))
+    chans = {}
+    for every, forced in ((1, None), (2, None), (1, True)):
+        path = tmp_path / f"c{every}{forced}.rrd"
+        obs = RerunObserver(path, image_every=every, decay_colormap=forced)
+        obs.on_start(RunInfo("c", cam, Config()))
+        for f in frames:
+            obs.on_window(f)
+        obs.close()
+        blob = bytes(read_entities(path)[P.DECAY]["rows"][0]["EncodedImage:blob"][0])
+        img = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
+        chans[(every, forced)] = 1 if img.ndim == 2 else img.shape[2]
+    assert chans == {(1, None): 1, (2, None): 3, (1, True): 3}
+
+
 def test_image_decimation(tmp_path):
     cam = default_camera()
     path = tmp_path / "every.rrd"

@@ -56,7 +56,7 @@ def test_rerun_web_viewer_screenshot(tmp_path):
 
     cam = default_camera()
     rrd = tmp_path / "shot.rrd"
-    obs = RerunObserver(rrd, image_every=1)
+    obs = RerunObserver(rrd, image_every=1, decay_colormap=True)  # inferno: what inferno_hot_pixels finds
     obs.on_start(RunInfo("screenshot", cam, Config(), has_ground_truth=True))
     for f in synthetic_frames(12, cam):
         obs.on_window(f)

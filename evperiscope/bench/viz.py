@@ -140,16 +140,20 @@ def _image_costs(make_source, cam, n_max: int = 120) -> dict:
             items.append((d, None if m is None else np.array(m)))
             if len(items) >= n_max:
                 break
-    jpeg = DecayJpeg()
-    t0 = time.process_time()
-    sizes = [len(jpeg.encode(d) or b"") for d, _ in items]
+    n = max(len(items), 1)
+    out = {"windows": len(items), "snapshot_ms": 1e3 * float(np.median(snap_s)) if snap_s else float("nan")}
+    for key, colormap in (("jpeg", True), ("grey_jpeg", False)):  # the u8 scaling is included in both
+        jpeg = DecayJpeg(colormap=colormap)
+        t0 = time.process_time()
+        sizes = [len(jpeg.encode(d) or b"") for d, _ in items]
+        out[f"{key}_ms"] = 1e3 * (time.process_time() - t0) / n
+        out[f"{key}_kb"] = float(np.mean(sizes)) / 1e3 if sizes else 0.0
     t1 = time.process_time()
     masks = [len(encode_mask(m)) for _, m in items if m is not None]
     t2 = time.process_time()
-    n = max(len(items), 1)
-    return {"windows": len(items), "snapshot_ms": 1e3 * float(np.median(snap_s)) if snap_s else float("nan"),
-            "jpeg_ms": 1e3 * (t1 - t0) / n, "jpeg_kb": float(np.mean(sizes)) / 1e3 if sizes else 0.0,
-            "mask_ms": 1e3 * (t2 - t1) / max(len(masks), 1), "mask_kb": float(np.mean(masks)) / 1e3 if masks else 0.0}
+    out.update({"mask_ms": 1e3 * (t2 - t1) / max(len(masks), 1),
+                "mask_kb": float(np.mean(masks)) / 1e3 if masks else 0.0})
+    return out
 
 
 def _map_logging(n_frames: int, tmp: Path) -> dict:
@@ -241,9 +245,9 @@ def run(args):
                       f"recording {rec_s:.2f} s",
                       ["run", "wall s", "ms / window", "vs pipeline", "x real time", "rrd MB", "target", "ok"])
         t.add("pipeline alone", base_s, 1e3 * base_s / n, 1.0, rec_s / base_s, "-", "-", "-")
-        t.add("+ Rerun, everything at full rate", full_s, 1e3 * full_s / n, ratio, rec_s / full_s,
+        t.add("+ Rerun, everything at full rate (grey decay JPEG)", full_s, 1e3 * full_s / n, ratio, rec_s / full_s,
               full_rrd.stat().st_size / 1e6, "<= 3x pipeline", bool(ratio <= 3.0))
-        t.add(f"+ Rerun, --image-every {args.image_every}", dec_s, 1e3 * dec_s / n, dec_s / base_s, rt_factor,
+        t.add(f"+ Rerun, --image-every {args.image_every} (inferno)", dec_s, 1e3 * dec_s / n, dec_s / base_s, rt_factor,
               dec_rrd.stat().st_size / 1e6, ">= 2x real time", bool(rt_factor >= 2.0))
         import os
 
@@ -279,7 +283,9 @@ def run(args):
         ic = _image_costs(make_source, cam)
         t3 = rep.table(f"image path, CPU per logged window ({ic['windows']} windows)", ["step", "thread", "ms", "kB"])
         t3.add("decay snapshot (pipeline's sparse pixels)", "run loop", ic["snapshot_ms"], "-")
-        t3.add("decay image: colormap + JPEG q75", "image worker", ic["jpeg_ms"], ic["jpeg_kb"])
+        t3.add("decay image: inferno colormap + JPEG q75 (decimated runs)", "image worker", ic["jpeg_ms"],
+               ic["jpeg_kb"])
+        t3.add("decay image: grey JPEG q75 (full rate)", "image worker", ic["grey_jpeg_ms"], ic["grey_jpeg_kb"])
         t3.add("mask: 1-bit PNG", "image worker", ic["mask_ms"], ic["mask_kb"])
         rd = _reader_rates(path) if (path := getattr(make_source, "path", None)) is not None else None
         if rd is not None:

@@ -22,6 +22,7 @@ def _sqrt_inferno_lut() -> np.ndarray:
 
 
 _LUT = _sqrt_inferno_lut()  # 256 x 1 x 3 BGR: square-root scaling folded into the colormap
+_SQRT_LUT = np.round(np.sqrt(np.arange(256) / 255.0) * 255.0).astype(np.uint8)  # the same scaling, grey
 
 
 def colormap_decay(decay: np.ndarray, scale: float | None = None) -> np.ndarray:
@@ -141,13 +142,15 @@ class DecayJpeg:
     per thread.
     """
 
-    def __init__(self, jpeg_quality: int = 75) -> None:
+    def __init__(self, jpeg_quality: int = 75, colormap: bool = True) -> None:
         self.params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
+        self.colormap = bool(colormap)  # False: square-root scaled grey (one channel, ~2.5x cheaper)
         self._u8: np.ndarray | None = None
         self._bgr: np.ndarray | None = None
 
     def image(self, src) -> np.ndarray | None:
-        """The BGR image of :func:`decay_source`'s output (a view of the reused buffer), or None."""
+        """The BGR image (grey when ``colormap`` is False) of :func:`decay_source`'s output (a view of the
+        reused buffer), or None."""
         if src is None:
             return None
         if callable(getattr(src, "u8", None)):  # a captured state: scaled straight from its dense copy
@@ -167,6 +170,8 @@ class DecayJpeg:
                 u8.reshape(-1)[np.asarray(src.idx)] = cv2.convertScaleAbs(val, alpha=255.0 / m).ravel()
         else:
             u8 = decay_u8_from(src)
+        if not self.colormap:
+            return cv2.LUT(u8, _SQRT_LUT, dst=u8)
         if self._bgr is None or self._bgr.shape[:2] != u8.shape:
             self._bgr = np.empty(u8.shape + (3,), np.uint8)
         return cv2.applyColorMap(u8, _LUT, dst=self._bgr)

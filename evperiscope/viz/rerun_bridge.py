@@ -422,13 +422,18 @@ class RerunObserver(Observer):
         a bounded queue makes the run loop wait rather than drop images.
     owned: objects with a ``stop()`` method stopped on :meth:`close` (a served viewer).
     depth_every: log every N-th UAV depth image of ``frame.extra["depth"]`` (half size).
+    decay_colormap: the decay image's JPEG in the square-root inferno colormap (True) or square-root
+        scaled grey (False, one channel: ~2.5x cheaper to encode, ~2.5x smaller). None (default):
+        inferno when images are decimated (``image_every`` > 1), grey at full rate, where the colour
+        JPEG is the largest logging cost.
     """
 
     def __init__(self, rrd_path: str | Path | None = None, *, grpc_url: str | None = None,
                  image_every: int = 1, flush_every: int | None = None, name: str | None = None,
                  application_id: str = APP_ID, recording_id: str | None = None,
                  jpeg_quality: int = 75, trajectory_len: int = 400, memory: bool = False,
-                 owned: list | None = None, image_thread: bool = True, depth_every: int = 5) -> None:
+                 owned: list | None = None, image_thread: bool = True, depth_every: int = 5,
+                 decay_colormap: bool | None = None) -> None:
         if image_every < 1:
             raise ValueError("image_every must be >= 1")
         self.image_every = int(image_every)
@@ -480,7 +485,8 @@ class RerunObserver(Observer):
         self._img_queue: queue.Queue | None = None
         self._img_thread: threading.Thread | None = None
         # images and 2D overlays are encoded into rows and sent in batches (send_columns), like the series
-        self._jpeg = DecayJpeg(self.jpeg_quality)
+        self.decay_colormap = self.image_every > 1 if decay_colormap is None else bool(decay_colormap)
+        self._jpeg = DecayJpeg(self.jpeg_quality, colormap=self.decay_colormap)
         self._img_cols = {p: _Columns() for p in (P.DECAY, P.MASK, P.CENTROIDS, P.REPROJECTED, P.YAW_ARROW)}
         self._img_pending = 0
         self._img_sent_wall = time.monotonic()
