@@ -56,8 +56,8 @@ def test_decay_jpeg_reuses_buffers_and_matches_the_plain_encoder():
     assert enc.encode(None) is None
 
 
-def test_grey_decay_jpeg_is_the_square_root_scaled_u8():
-    from evperiscope.viz.imaging import _SQRT_LUT
+def test_grey_decay_jpeg_is_the_brightness_of_the_inferno_image():
+    from evperiscope.viz.imaging import _GREY_LUT
 
     rng = np.random.default_rng(8)
     grey = DecayJpeg(jpeg_quality=90, colormap=False)
@@ -65,11 +65,12 @@ def test_grey_decay_jpeg_is_the_square_root_scaled_u8():
         u8 = decay_u8_from(src)
         img = grey.image(src)
         assert img.ndim == 2  # one channel
-        np.testing.assert_array_equal(img, _SQRT_LUT[u8])
+        colour = cv2.applyColorMap(u8, _LUT)
+        np.testing.assert_array_equal(img, cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY))  # its luma, pixel by pixel
         back = cv2.imdecode(np.frombuffer(grey.encode(src), np.uint8), cv2.IMREAD_UNCHANGED)
         assert back.ndim == 2 and np.abs(back.astype(int) - img).mean() < 3.0
-    # the scaling is the colormap's: grey level i is where inferno's ramp puts level i
-    assert _SQRT_LUT[0] == 0 and _SQRT_LUT[255] == 255 and _SQRT_LUT[64] == 128
+    # brighter decay, brighter grey; black stays black
+    assert _GREY_LUT[0] == 0 and np.all(np.diff(_GREY_LUT.astype(int)) >= 0) and _GREY_LUT[255] > 230
 
 
 def test_decay_source_prefers_a_cheap_capture_and_scans_later():

@@ -22,7 +22,8 @@ def _sqrt_inferno_lut() -> np.ndarray:
 
 
 _LUT = _sqrt_inferno_lut()  # 256 x 1 x 3 BGR: square-root scaling folded into the colormap
-_SQRT_LUT = np.round(np.sqrt(np.arange(256) / 255.0) * 255.0).astype(np.uint8)  # the same scaling, grey
+# grey: the brightness (BT.601 luma) of the inferno image, so faint pixels stay as visible as in colour
+_GREY_LUT = np.ascontiguousarray(cv2.cvtColor(_LUT, cv2.COLOR_BGR2GRAY).reshape(256))
 
 
 def colormap_decay(decay: np.ndarray, scale: float | None = None) -> np.ndarray:
@@ -144,7 +145,7 @@ class DecayJpeg:
 
     def __init__(self, jpeg_quality: int = 75, colormap: bool = True) -> None:
         self.params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)]
-        self.colormap = bool(colormap)  # False: square-root scaled grey (one channel, ~2.5x cheaper)
+        self.colormap = bool(colormap)  # False: grey, the inferno image's luma (one channel, ~40 % cheaper)
         self._u8: np.ndarray | None = None
         self._bgr: np.ndarray | None = None
 
@@ -171,7 +172,7 @@ class DecayJpeg:
         else:
             u8 = decay_u8_from(src)
         if not self.colormap:
-            return cv2.LUT(u8, _SQRT_LUT, dst=u8)
+            return cv2.LUT(u8, _GREY_LUT, dst=u8)
         if self._bgr is None or self._bgr.shape[:2] != u8.shape:
             self._bgr = np.empty(u8.shape + (3,), np.uint8)
         return cv2.applyColorMap(u8, _LUT, dst=self._bgr)

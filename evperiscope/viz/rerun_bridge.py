@@ -422,10 +422,10 @@ class RerunObserver(Observer):
         a bounded queue makes the run loop wait rather than drop images.
     owned: objects with a ``stop()`` method stopped on :meth:`close` (a served viewer).
     depth_every: log every N-th UAV depth image of ``frame.extra["depth"]`` (half size).
-    decay_colormap: the decay image's JPEG in the square-root inferno colormap (True) or square-root
-        scaled grey (False, one channel: ~2.5x cheaper to encode, ~2.5x smaller). None (default):
-        inferno when images are decimated (``image_every`` > 1), grey at full rate, where the colour
-        JPEG is the largest logging cost.
+    decay_colormap: the decay image's JPEG in the square-root inferno colormap (True) or in grey
+        (False: the inferno image's brightness, one channel, ~40 % cheaper to encode and ~10 % smaller).
+        None (default): inferno when images are decimated (``image_every`` > 1), grey at full rate,
+        where the colour JPEG is the largest logging cost.
     """
 
     def __init__(self, rrd_path: str | Path | None = None, *, grpc_url: str | None = None,
