@@ -131,3 +131,26 @@ def test_orchard_run_carved_map_is_inside_its_voxelized_returns_and_far_returns_
         q = res[name]
         assert 0.0 < q["points_precision"] <= 1.0
         assert q["points_tree_m3"] + q["points_floor_m3"] == pytest.approx(q["points_precision"] * q["points_m3"])
+
+
+def test_eval_mapping_report_has_the_carved_and_the_voxelized_tables(monkeypatch):
+    import argparse
+
+    import evperiscope.eval.mapping as em
+
+    small = World(trees=(Tree(3.0, 2.0), Tree(3.0, 12.0)),
+                  grass=(GrassPatch(-10.0, 16.0, -14.0, 18.0, height_m=0.3, density_per_m=4.0),),
+                  bounds=(-1.0, 6.0, -4.0, 4.0), ugv_start=(0.0, 0.0, 0.0), drive_path=((0.0, 0.0), (4.0, 0.0)))
+    asked = []
+    monkeypatch.setattr(em, "orchard_world", lambda seed, rows, margin: asked.append((rows, margin)) or small)
+    p = argparse.ArgumentParser()
+    em.add_arguments(p)
+    args = p.parse_args(["--lidar", "vlp16", "--speed", "2.0", "--outer-rows", "2", "--field-margin", "10"])
+    rep = em.run(args)
+    assert asked == [(2, 10.0)]
+    carved, points = rep.tables[0], rep.tables[1]
+    assert "floor_voxels_per_column" in carved.columns and "beyond_area_m3" in points.columns
+    row = dict(zip(points.columns, points.rows[0]))
+    assert row["method"] == lidar_label("vlp16") and row["beyond_area_m3"] > 0 and 0 < row["precision"] <= 1
+    assert row["floor_depth_m"] >= 0.0 and row["volume_m3"] >= row["in_area_m3"]
+    assert rep.data["methods"][lidar_label("vlp16")]["points_m3"] == pytest.approx(row["volume_m3"])

@@ -309,7 +309,8 @@ def _cloud_metrics(world: World, cloud: VoxelSet, m: VoxelMap, half: float) -> d
     if not len(idx):
         return {"points_m3": 0.0, "points_tree_m3": 0.0, "points_floor_m3": 0.0, "points_precision": float("nan"),
                 "points_aoi_m3": 0.0, "points_aoi_precision": float("nan"), "points_beyond_m3": 0.0,
-                "points_floor_area_m2": 0.0, "points_reach_m": 0.0}
+                "points_floor_area_m2": 0.0, "points_reach_m": 0.0, "points_crown_top_m3": 0.0,
+                "points_floor_depth_m": float("nan")}
     c = m.origin + (idx + 0.5) * m.voxel_m
     solid = solid_sdf(world, c) <= half
     tree = solid_sdf(world, c, grass=False, ground=False) <= half
@@ -322,7 +323,23 @@ def _cloud_metrics(world: World, cloud: VoxelSet, m: VoxelMap, half: float) -> d
             "points_aoi_m3": int(aoi.sum()) * vol,
             "points_aoi_precision": float(solid[aoi].mean()) if aoi.any() else float("nan"),
             "points_beyond_m3": int((~aoi).sum()) * vol, "points_floor_area_m2": float(len(cols) * m.voxel_m ** 2),
-            "points_reach_m": float(np.percentile(d_line, 99))}
+            "points_reach_m": float(np.percentile(d_line, 99)),
+            "points_crown_top_m3": int(np.count_nonzero(tree & (c[:, 2] > _crown_mid(world)))) * vol,
+            "points_floor_depth_m": _floor_depth(world, c[floor])}
+
+
+def _floor_depth(world: World, c: np.ndarray) -> float:
+    """Mean depth (m) below the grass top of the floor voxels' centres that lie in the grass field."""
+    if not len(c) or not len(world.grass):
+        return float("nan")
+    top = world.height_at(c[:, :2], grass=True)
+    g = world.in_grass(c[:, :2])
+    return float(np.mean(top[g] - c[g, 2])) if g.any() else float("nan")
+
+
+def _per_column(floor_m3: float, area_m2: float, voxel_m: float) -> float:
+    """Mean floor-layer thickness in voxels per occupied ground-plan column."""
+    return floor_m3 / (area_m2 * voxel_m) if area_m2 > 0 else float("nan")
 
 
 def _floor_area(m: VoxelMap, world: World, on_tree: np.ndarray, half: float) -> float:
@@ -387,24 +404,27 @@ def run(args) -> Report:
     rep = Report(f"evperiscope eval mapping: orchard row, {args.voxel:g} m voxels")
     t = rep.table("Volume mapped (the paper's table) and accuracy against the true world",
                   ["method", "volume_m3", "paper_m3", "tree_m3", "crown_top_m3", "floor_m3", "floor_area_m2",
-                   "precision", "tree_recall", "surface_recall"])
+                   "floor_voxels_per_column", "precision", "tree_recall", "surface_recall"])
     for n in [lidar_label(x) for x in lidars] + list(ORDER):
         r = res[n]
         paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
                              ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
         t.add(n, r["volume_m3"], paper, r["tree_m3"], r["crown_top_m3"], r["floor_m3"], r["floor_area_m2"],
-              r["precision"], r["tree_recall"], r["surface_recall"])
+              _per_column(r["floor_m3"], r["floor_area_m2"], args.voxel), r["precision"], r["tree_recall"],
+              r["surface_recall"])
     t2 = rep.table("Voxelized returns (the paper's protocol: each method's registered returns voxelized at 0.1 m, "
                    "no carving, no area clipping)",
-                   ["method", "volume_m3", "paper_m3", "tree_m3", "floor_m3", "floor_area_m2", "precision",
-                    "in_area_m3", "in_area_precision", "beyond_area_m3", "reach_99pct_m"])
+                   ["method", "volume_m3", "paper_m3", "tree_m3", "crown_top_m3", "floor_m3", "floor_area_m2",
+                    "floor_voxels_per_column", "floor_depth_m", "precision", "in_area_m3", "in_area_precision",
+                    "beyond_area_m3", "reach_99pct_m"])
     for n in [lidar_label(x) for x in lidars] + list(ORDER):
         r = res[n]
         paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
                              ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
-        t2.add(n, r["points_m3"], paper, r["points_tree_m3"], r["points_floor_m3"], r["points_floor_area_m2"],
-               r["points_precision"], r["points_aoi_m3"], r["points_aoi_precision"], r["points_beyond_m3"],
-               r["points_reach_m"])
+        t2.add(n, r["points_m3"], paper, r["points_tree_m3"], r["points_crown_top_m3"], r["points_floor_m3"],
+               r["points_floor_area_m2"], _per_column(r["points_floor_m3"], r["points_floor_area_m2"], args.voxel),
+               r["points_floor_depth_m"], r["points_precision"], r["points_aoi_m3"], r["points_aoi_precision"],
+               r["points_beyond_m3"], r["points_reach_m"])
     cam = res["UGV Camera"]["volume_m3"]
     ratios = {k: res[f"EVPeriscope ({k})"]["volume_m3"] / cam if cam else float("nan")
               for k in ("fixed", "estimated", "fused")}
@@ -419,6 +439,9 @@ def run(args) -> Report:
     rep.notes.append(f"world: orchard block of {meta['n_trees']} trees ({args.outer_rows} rows beyond the mapped four on "
                      f"each side), grass field {args.field_margin:g} m beyond the area of interest "
                      f"{meta['area_of_interest']} (the carved maps cover that area only)")
+    rep.notes.append("voxelized returns: in_area = inside the carved maps' box, beyond_area = outside it; "
+                     "reach_99pct_m = 99th percentile of the voxels' distance from the drive line; floor_depth_m = "
+                     "mean depth of the floor voxels below the grass top; precision = share touching a true solid")
     rep.notes.append("tree_m3 = occupied voxels touching a trunk or crown (crown_top_m3: those above the crown "
                      "centres); floor_m3 = touching only the grass top / ground, over floor_area_m2 of ground plan; "
                      "volume - tree - floor = false positives")
