@@ -128,7 +128,9 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
     before the observers, and may add entries (map updates) to ``frame.extra`` for them.
     ``ugv_feedforward``: the driver's last ``(v, omega)`` (what the UGV executes over the next window) is
     handed to ``Mission.step`` as ``feedforward_cam`` (``controller.feedforward_from_ugv``: cam X = UGV
-    forward), so the UAV moves with the robot instead of lagging it; False = PID only.
+    forward), so the UAV moves with the robot instead of lagging it; False = PID only. A driver with a
+    ``feedforward_command`` attribute that is not None (set at each call) feeds that ``(v, omega)`` forward
+    instead (e.g. the command the UGV will execute a little later, so the UAV's own response lag is led).
     ``render_after_land=False``: once the mission has commanded PX4's land mode, the simulator only
     flies (``Simulator.set_render_events(False)``: no events, the pipeline sees empty windows): PX4
     lands on its own, so the touchdown is the same, and the most expensive windows (the UAV closest to
@@ -231,7 +233,8 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
             if vw is not None:
                 sim.set_ugv_velocity(*vw)
                 if ugv_feedforward:
-                    ff = feedforward_from_ugv(*vw)
+                    lead = getattr(ugv_driver, "feedforward_command", None)
+                    ff = feedforward_from_ugv(*(vw if lead is None else lead))
             if log is not None:
                 log.send(cmd)
             if bar is not None:
