@@ -134,3 +134,18 @@ def test_driver_slew_limits_the_yaw_rate_it_sends():
     assert np.max(np.abs(drv._cmd[1])) > 0 or np.any(w != 0)  # the tracker asks for a turn (goal to the right)
     with pytest.raises(InputError):
         ClosedLoopDriver(world, localization="gps")
+
+
+def test_driver_feeds_forward_each_command_before_the_ugv_executes_it():
+    world = World(trees=(Tree(5.0, 3.0),), bounds=(-2.0, 8.0, -3.0, 3.0), waypoint=(6.0, -1.5))
+    drv = ClosedLoopDriver(world, relpose="fixed", feedforward_lead_s=0.05)  # 10 windows
+    assert drv(_frame(995_000, np.eye(4), state="acquiring")) is None and drv.feedforward_command is None
+    sent, ff = [], []
+    for k in range(120):
+        sent.append(drv(_frame(1_000_000 + 5000 * k, np.eye(4))))
+        ff.append(drv.feedforward_command)
+    assert any(w != 0.0 for _, w in ff)
+    assert sent[:10] == [(0.0, 0.0)] * 10  # the UGV starts 10 windows after the feed-forward
+    assert sent[10:] == ff[:-10]
+    none = ClosedLoopDriver(world, relpose="fixed", feedforward_lead_s=0.0)
+    assert none(_frame(1_000_000, np.eye(4))) is not None and none.feedforward_command is None

@@ -8,6 +8,12 @@ into the shared voxel map with the UAV's VIO pose; the UGV localizes in that map
 relative pose from the pipeline (``--relpose estimated``) or the tracking setpoint (``fixed``, the paper's);
 1 Hz: 2.5D grid + A*; 2 Hz: motion-primitive plan; 20 Hz: Kanayama tracker -> (v, omega) ->
 ``Simulator.set_ugv_velocity`` (UGV capped at 0.35 m/s: the UAV's planar command limit is 0.5 m/s).
+``--localization fused`` (default): the UGV's pose is an EKF
+(:class:`~evperiscope.mapping.localization.UgvPoseFilter`) of its own wheel odometry + gyro
+(:class:`~evperiscope.mapping.ugv.WheelOdometry`) and that periscope pose, with the UAV VIO's drift as a bias
+state: the planner uses the pose as the map sees it, the goal test the pose with the drift removed
+(``periscope``: the periscope pose alone, as before). The yaw rate sent is slew-limited and reaches the UGV
+``feedforward_lead_s`` after the UAV's feed-forward (the UAV's yaw response lag is led).
 ``--jobs N`` runs seeds in N worker processes; ``--jsonl FILE`` keeps one JSON line per finished run and
 resumes from it.
 
@@ -162,7 +168,8 @@ class ClosedLoopDriver:
     def __init__(self, sim_world, relpose: str = "estimated", depth_rate_hz: float = 5.0,
                  max_speed_mps: float = 0.35, map_feed=None, control=None, hold_s: float = 0.5,
                  ugv_radius_m: float | None = None, settle_s: float = 3.0, localization: str = "fused",
-                 odometry_seed: int = 0, max_yaw_accel_radps2: float | None = 0.5):
+                 odometry_seed: int = 0, max_yaw_accel_radps2: float | None = 0.5,
+                 feedforward_lead_s: float = 0.15):
         from ..mapping.localization import UgvPoseFilter
         from ..mapping.primitives import PrimitiveConfig
         from ..mapping.ugv import WheelOdometry
@@ -181,6 +188,12 @@ class ClosedLoopDriver:
         self.odometry = WheelOdometry(seed=odometry_seed) if fused else None
         self.filter = UgvPoseFilter() if fused else None
         self.max_yaw_accel = max_yaw_accel_radps2
+        # the UGV executes each command feedforward_lead_s after the UAV's feed-forward gets it (fly reads
+        # feedforward_command), so the UAV's yaw response lag (~75 ms, measured) is led, not followed
+        from collections import deque
+
+        self._lead = deque(maxlen=max(0, int(round(feedforward_lead_s / 0.005))) + 1)
+        self.feedforward_command = None
         self.depth_period_us = int(1e6 / depth_rate_hz)
         self._next_depth_us = 0
         self._next_cmd_us = 0
@@ -247,6 +260,8 @@ class ClosedLoopDriver:
                 self.reached_t_us is not None and t_us - self.reached_t_us >= self.hold_us)):
             self.control.stop()
         if frame.mission_state != "tracking" or self._T_map_uav is None:
+            self.feedforward_command = None
+            self._lead.clear()
             if self.t0_us is not None:
                 self._out = (0.0, 0.0)
                 return self._out
@@ -301,15 +316,23 @@ class ClosedLoopDriver:
             self._cmd = (c.v_mps, c.omega_radps)
 
     def _smoothed(self, t_us: int) -> tuple[float, float]:
-        """The command sent this window: the tracker's speed, its yaw rate slew-limited (``max_yaw_accel``)
-        so the UAV above, fed this as feed-forward, is not asked for yaw-rate steps it can only lag."""
+        """The command of this window: the tracker's speed, its yaw rate slew-limited (``max_yaw_accel``)
+        so the UAV above is not asked for yaw-rate steps it can only lag. It is the feed-forward now
+        (``feedforward_command``) and reaches the UGV ``feedforward_lead_s`` later (the returned pair)."""
         v, w = self._cmd
         if self.max_yaw_accel is not None:
             dw = self.max_yaw_accel * 0.005  # per 5 ms window
             w0 = self._out[1]
             w = float(np.clip(w, w0 - dw, w0 + dw))
         self._out = (float(v), float(w))
-        return self._out
+        if self._lead.maxlen <= 1:
+            self.feedforward_command = None
+            return self._out
+        if not self._lead:
+            self._lead.extend([(0.0, 0.0)] * (self._lead.maxlen - 1))
+        self._lead.append(self._out)
+        self.feedforward_command = self._out
+        return self._lead[0]
 
     def metrics(self) -> dict:
         """Scores of the run so far (see the class docstring)."""

@@ -315,21 +315,28 @@ class UgvPoseFilter:
     re-expressed through the relative pose), modelled as pose + bias + white noise (``meas_*``: the
     relative-pose error, short-correlated), behind a chi-square gate.
 
+    Defaults follow the sensor models: the odometry's along-track noise covers
+    :class:`~evperiscope.mapping.ugv.WheelOdometry`'s 2 % scale error over ~10 m (0.06 m/sqrt(m)), across
+    the track it is the gyro's heading (0.015 m/sqrt(m)); the VIO drift (the simulator's ZED-Mini-like VIO,
+    1.5 % of the distance the UAV flies, which in gusts is more than the UGV drives) 0.04 m/sqrt(m) of UGV
+    travel plus 0.02 m/sqrt(s).
+
     Why: the periscope pose has ~0.1 m of fast noise (the relative pose) on top of a drift of ~1.5 % of
     the distance (VIO); the odometry is smooth over seconds but drifts with the distance too. The filter
     removes the fast noise (a goal test on the raw estimate stops where a noise excursion first touches
     the tolerance) and splits the slow error between the two drifts by their models.
     """
 
-    def __init__(self, odo_along_m_per_sqrt_m: float = 0.03, odo_across_m_per_sqrt_m: float = 0.015,
-                 odo_yaw_deg_per_sqrt_s: float = 0.05, vio_m_per_sqrt_m: float = 0.03,
-                 vio_yaw_deg_per_sqrt_m: float = 0.1, meas_xy_m: float = 0.15, meas_yaw_deg: float = 3.0,
-                 gate_chi2: float = 16.3):
+    def __init__(self, odo_along_m_per_sqrt_m: float = 0.06, odo_across_m_per_sqrt_m: float = 0.015,
+                 odo_yaw_deg_per_sqrt_s: float = 0.05, vio_m_per_sqrt_m: float = 0.04,
+                 vio_yaw_deg_per_sqrt_m: float = 0.1, vio_m_per_sqrt_s: float = 0.02, meas_xy_m: float = 0.15,
+                 meas_yaw_deg: float = 3.0, gate_chi2: float = 16.3):
         self.q_along = float(odo_along_m_per_sqrt_m) ** 2
         self.q_across = float(odo_across_m_per_sqrt_m) ** 2
         self.q_yaw = np.radians(odo_yaw_deg_per_sqrt_s) ** 2
         self.q_b = float(vio_m_per_sqrt_m) ** 2
         self.q_byaw = np.radians(vio_yaw_deg_per_sqrt_m) ** 2
+        self.q_bt = max(float(vio_m_per_sqrt_s) ** 2, 1e-6)  # a little over time at least: the gate never locks
         self.R = np.diag([meas_xy_m ** 2, meas_xy_m ** 2, np.radians(meas_yaw_deg) ** 2])
         self.gate = float(gate_chi2)
         self.x: np.ndarray | None = None
@@ -381,7 +388,7 @@ class UgvPoseFilter:
         Q = np.zeros((6, 6))
         Q[:2, :2] = G @ np.diag([self.q_along * ds, self.q_across * ds]) @ G.T
         Q[2, 2] = self.q_yaw * max(float(dt_s), 0.0)
-        Q[3, 3] = Q[4, 4] = self.q_b * ds + 1e-6 * max(float(dt_s), 0.0)  # + a little over time: never locks
+        Q[3, 3] = Q[4, 4] = self.q_b * ds + self.q_bt * max(float(dt_s), 0.0)
         Q[5, 5] = self.q_byaw * ds + 1e-7 * max(float(dt_s), 0.0)
         self.P = F @ self.P @ F.T + Q
 
