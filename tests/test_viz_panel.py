@@ -387,3 +387,5 @@ def test_cli_run_tune_paused_end_to_end(tmp_path):
     assert request and request[0]["t"] == t0 * 1000 and request[0]["window"] == 0
     assert [r["Scalars:scalars"][0] for r in ents[f"{P.TUNING}/perception/tau_ms"]["rows"]] == [20.0, 8.0]
     assert any(r["TextLog:text"][0].startswith("seek to") for r in ents[P.LOG_RUN]["rows"])
+    # a replay logs the commands the controller would send (the panel's PID gains act on them)
+    assert len(ents[P.COMMAND]["rows"]) == 21

@@ -213,6 +213,48 @@ def test_decay_colour_at_decimated_rates_grey_at_full_rate(tmp_path):
     assert chans == {(1, None): 1, (2, None): 3, (1, True): 3}
 
 
+def test_command_preview_logs_what_the_controller_would_send(tmp_path):
+    """A replay's command series: the PID controller on each window's estimate, following tuned gains."""
+    from dataclasses import replace as dc_replace
+
+    from evperiscope.control.controller import VelocityController
+    from evperiscope.viz.session import CommandPreview
+
+    cam, cfg = default_camera(), Config()
+    frames = [dc_replace(f, command=None) for f in synthetic_frames(12, cam, seed=6)]
+    prev, ref = CommandPreview(cfg), VelocityController(cfg.control)
+    path = tmp_path / "cmd.rrd"
+    obs = RerunObserver(path)
+    obs.on_start(RunInfo("cmd", cam, cfg))
+    stiffer = cfg.replace(control={"kp_xy": 3.0 * cfg.control.kp_xy})
+    want = []
+    for i, f in enumerate(frames):
+        if i == 6:
+            prev.on_config(f.result.t0_us, stiffer, {})
+            ref.set_config(stiffer.control)
+        prev.on_window(f)
+        obs.on_window(f)
+        c = ref.update(f.result, f.result.t1_us)
+        assert f.command == c
+        want.append([c.vx_mps, c.vy_mps, c.vz_mps, c.yaw_rate_radps])
+    obs.close()
+    rows = {r["window"]: r["Scalars:scalars"] for r in read_entities(path)[P.COMMAND]["rows"]}
+    np.testing.assert_allclose(np.array([rows[f.result.index] for f in frames]), np.array(want), rtol=1e-12)
+    # the stiffer gain changed the planar command (same windows, controller without the change)
+    plain = VelocityController(cfg.control)
+    base = [plain.update(f.result, f.result.t1_us) for f in frames]
+    assert any(abs(base[i].vx_mps - frames[i].command.vx_mps) > 1e-6 for i in range(6, 12))
+    assert all(base[i] == frames[i].command for i in range(6))
+    # a seek (time going back) restarts the controller: the same command as a fresh one
+    again = dc_replace(frames[3], command=None)
+    prev.on_window(again)
+    assert again.command == VelocityController(stiffer.control).update(frames[3].result, frames[3].result.t1_us)
+    # a closed loop's own command is left alone
+    sent = dc_replace(frames[4], command=frames[0].command)
+    prev.on_window(sent)
+    assert sent.command is frames[0].command
+
+
 def test_image_decimation(tmp_path):
     cam = default_camera()
     path = tmp_path / "every.rrd"

@@ -161,7 +161,7 @@ def main(args) -> int:
 
         observers += build_observers(rrd=args.rrd, serve=args.serve, tune=args.tune,
                                      image_every=args.image_every, camera=cam, config=cfg, control=control,
-                                     name=Path(args.source).name)
+                                     name=Path(args.source).name, preview_commands=True)
     if getattr(info, "exact", True):
         what = f"{info.n_events or '?'} events"
     else:  # from the summary: the message count is known, the event count only estimated (evperiscope info counts)
