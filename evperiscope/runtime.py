@@ -13,6 +13,7 @@ from __future__ import annotations
 import threading
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -133,8 +134,31 @@ def truth_lookup(ground_truth, t_us: int, tol_us: int = 20_000):
     return Ts[best]
 
 
-def read_ground_truth(path, topic: str = "/ground_truth/T_cam_body"):
-    """(t_us, T) from a recording's ground-truth topic, or None when absent or unreadable."""
+GT_TOPIC = "/ground_truth/T_cam_body"
+
+
+def gt_sidecar(path) -> Path:
+    """``FILE.gt.tum`` beside ``FILE.mcap`` / ``FILE.db3``: the simulator writes the same T_cam_body there."""
+    path = Path(path)
+    return path.with_name(path.stem + ".gt.tum")
+
+
+def read_ground_truth(path, topic: str = GT_TOPIC):
+    """(t_us, T) from a recording's ground-truth topic, or None when absent or unreadable.
+
+    For the default topic a ``FILE.gt.tum`` sidecar is read instead when it exists (the simulator writes
+    both, equal to 1e-8): reading the topic decompresses every chunk of the bag (about 0.4 s per second of
+    recording at 6 Mev/s), the sidecar takes milliseconds, so a long simulated bag starts at once.
+    """
+    if topic == GT_TOPIC and gt_sidecar(path).is_file():
+        from .errors import EVPeriscopeError
+        from .io.tum import read_tum
+        try:
+            ts, Ts = read_tum(gt_sidecar(path))
+        except (OSError, ValueError, EVPeriscopeError):  # a broken sidecar: the topic below
+            ts = None
+        if ts is not None and len(ts):
+            return np.asarray(ts, dtype=np.int64), np.asarray(Ts, dtype=np.float64)
     try:
         from .io.ros2 import read_poses  # io-ros
     except ImportError:

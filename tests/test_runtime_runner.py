@@ -175,3 +175,32 @@ def test_run_command_exports_tum_and_centroids(tmp_path):
     assert main(["run", str(mcap), "--rotors", "2", "--export-centroids", str(csv), "--no-progress"]) == 0
     assert csv.read_text().splitlines()[0] == "t_s,u0,v0,u1,v1"
     assert main(["run", str(tmp_path / "missing.mcap")]) == 1
+
+
+def test_ground_truth_prefers_the_sidecar_and_falls_back_to_the_topic(tmp_path):
+    from evperiscope.io.ros2 import McapWriter
+    from evperiscope.io.tum import write_tum
+    from evperiscope.runtime import GT_TOPIC, gt_sidecar, read_ground_truth
+
+    bag = tmp_path / "r.mcap"
+    t_us = np.arange(5, dtype=np.int64) * 10_000
+    T_topic = np.stack([T_from_pose(0.0, 0.1 * i, 1.0 + 0.1 * i, 0.0, 0.02 * i, 0.3 * i) for i in range(5)])
+    with McapWriter(bag) as w:
+        for t, T in zip(t_us, T_topic):
+            w.write_pose(GT_TOPIC, int(t), T, frame_id="cam")
+    ts, Ts = read_ground_truth(bag)  # no sidecar: the topic
+    np.testing.assert_array_equal(ts, t_us)
+    np.testing.assert_allclose(Ts, T_topic, atol=1e-12)
+
+    T_side = T_topic.copy()
+    T_side[:, 2, 3] += 5.0  # distinguishable from the topic
+    write_tum(gt_sidecar(bag), t_us, T_side)
+    assert gt_sidecar(bag).name == "r.gt.tum"
+    ts, Ts = read_ground_truth(bag)
+    np.testing.assert_allclose(Ts[:, 2, 3], T_side[:, 2, 3], atol=1e-6)
+    # another topic is never answered from the sidecar
+    assert read_ground_truth(bag, topic="/ground_truth/other") is None
+
+    gt_sidecar(bag).write_text("not a trajectory\n")  # a broken sidecar: back to the topic
+    ts, Ts = read_ground_truth(bag)
+    np.testing.assert_allclose(Ts, T_topic, atol=1e-12)
