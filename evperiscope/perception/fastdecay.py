@@ -20,9 +20,13 @@ but nothing walks the whole set of non-zero pixels per window:
 Per pixel the hot path keeps 4 bytes, the float32 accumulator: a pixel is live
 (S > floor) when its accumulator is non-zero, and during a window the sign bit
 marks the pixels already touched in it (restored before the window returns); per
-raw pixel one 8-byte record (rectified index, area weight). The image's state is
-mostly out of cache when a window starts, so the cost is the cache lines touched;
-the scatters prefetch the record and the accumulator of events ahead.
+raw pixel one 8-byte record (rectified index, area weight) for the sparse scatter and
+one 16-byte record (the same, then the window's float64 time-weight sum) for the
+dense one. The image's state is mostly out of cache when a window starts, so the cost
+is the cache lines touched; the scatters prefetch the window's events (non-temporal:
+handed over by a reader, they are in main memory), the record and the accumulator of
+events ahead, and the death buckets the accumulator of the pixels ahead. The arrays
+sit in one block on transparent huge pages.
 
 The sums are recomputed exactly at every renormalization of the accumulator
 (every ``RENORM_TAUS`` tau), which bounds float drift. Per window the cost is
@@ -72,6 +76,29 @@ def _prefetch(typingctx, arr, idx):
     return sig, codegen
 
 
+@intrinsic
+def _prefetch_stream(typingctx, arr, idx):
+    """``llvm.prefetch`` (read, no temporal locality) of ``arr[idx]``: the window's events, read once."""
+    sig = types.void(arr, idx)
+
+    def codegen(context, builder, signature, args):
+        from llvmlite import ir
+
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+        i8p = ir.IntType(8).as_pointer()
+        i32 = ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 0), ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+PREFETCH_EVENTS = 192
+"""Events ahead that the scatters prefetch (one line per 4 events, non-temporal)."""
+
 PREFETCH_RECORD = 24
 PREFETCH_ACC = 8
 """Events (raw pixels) ahead whose raw-pixel record / accumulator are prefetched in the scatters. The
@@ -80,6 +107,8 @@ few of them."""
 PREFETCH_MAX_EVENTS_PER_PIXEL = 4
 """From this many events per live pixel on, the raw-pixel pre-sum prefetches nothing per event: its few
 raw pixels stay in cache, and the prefetch's own work (about 1 ns per event) would be the larger cost."""
+PREFETCH_BUCKET = 16
+"""Pixels ahead in a death bucket whose accumulator is prefetched."""
 
 
 @njit(cache=True, nogil=True)
@@ -97,7 +126,7 @@ def _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring):
 
 
 @njit(cache=True, nogil=True, inline="never")
-def _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height):
+def _scatter(acc, cand, old, ev, evb, t0, lut, base, lki, lkw, use_tab, width, height):
     """Add one window's event weights; lists the pixels touched for the first time in this window
     (``cand[:nc]``) with their values before it (``old[:nc]``). Returns ``nc``.
 
@@ -112,7 +141,13 @@ def _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height
     n = ev.shape[0]
     npx = width * height
     lkf = lki.reshape(-1)
+    isz = ev.itemsize
+    nb = evb.shape[0]
     for i in range(n):
+        if i & 3 == 0:  # the window's events: main memory when a reader thread handed them over
+            o = (i + PREFETCH_EVENTS) * isz
+            if o < nb:
+                _prefetch_stream(evb, o)
         if use_tab:  # prefetch the record, then (once it has arrived) the accumulator, of events ahead
             i1 = i + PREFETCH_RECORD
             if i1 < n:
@@ -150,24 +185,33 @@ def _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height
 
 
 @njit(cache=True, nogil=True, inline="never")
-def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height, prefetch):
+def _scatter_raw(acc, cand, old, rrf, rri, rrw, rlist, ev, evb, t0, lut, base, width, height, prefetch):
     """:func:`_scatter` for dense windows (many events per pixel).
 
     Per event only the time weight ``lut[t - t0]`` is summed, in float64, on the event's *raw* pixel
-    (``racc``, zero between windows; ``rlist`` lists the raw pixels hit). The undistortion (rectified
-    pixel, area weight) and the float32 accumulator are then visited once per raw pixel hit, not per
-    event: at high rates a pixel gets tens of events per window.
+    (``rrf[r, 1]``, zero between windows; ``rlist`` lists the raw pixels hit). The undistortion (rectified
+    pixel ``rri[r, 0]``, area weight ``rrw[r, 1]``) and the float32 accumulator are then visited once per
+    raw pixel hit, not per event: at high rates a pixel gets tens of events per window. The three are
+    views of one 16-byte record per raw pixel (see :class:`FastDecay`), so an isolated pixel costs one
+    cache line there, not two. Without an undistortion table the record is the identity with weight 1.
     """
     nl = lut.shape[0]
     nr = 0
     n = ev.shape[0]
     npx = width * height
+    rff = rrf.reshape(-1)
+    isz = ev.itemsize
+    nb = evb.shape[0]
     for i in range(n):
+        if i & 3 == 0:
+            o = (i + PREFETCH_EVENTS) * isz
+            if o < nb:
+                _prefetch_stream(evb, o)
         i1 = i + PREFETCH_RECORD
-        if prefetch and i1 < n:  # prefetch the raw-pixel sums of events ahead
+        if prefetch and i1 < n:
             r1 = np.int64(ev[i1].y) * width + np.int64(ev[i1].x)
             if r1 < npx:
-                _prefetch(racc, r1)
+                _prefetch(rff, 2 * r1 + 1)
         xi = np.int64(ev[i].x)
         yi = np.int64(ev[i].y)
         if xi >= width or yi >= height:
@@ -175,33 +219,24 @@ def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_t
         r = yi * width + xi
         d = ev[i].t - t0
         d = min(max(d, 0), nl - 1)
-        a = racc[r]
+        a = rrf[r, 1]
         rlist[nr] = r
         nr += np.int64(a == 0.0)
-        racc[r] = a + lut[d]
+        rrf[r, 1] = a + lut[d]
     nc = 0
-    lkf = lki.reshape(-1)
     for q in range(nr):
-        if use_tab:  # as in the direct scatter, over the raw pixels hit
-            q1 = q + PREFETCH_RECORD
-            if q1 < nr:
-                _prefetch(lkf, 2 * np.int64(rlist[q1]))
-            q2 = q + PREFETCH_ACC
-            if q2 < nr:
-                j2 = lki[rlist[q2], 0]
-                if j2 >= 0:
-                    _prefetch(acc, j2)
+        q2 = q + PREFETCH_ACC
+        if q2 < nr:
+            j2 = rri[rlist[q2], 0]
+            if j2 >= 0:
+                _prefetch(acc, j2)
         r = rlist[q]
-        tw = racc[r]
-        racc[r] = 0.0
-        if use_tab:
-            j = np.int64(lki[r, 0])
-            if j < 0:
-                continue
-            wgt = np.float64(lkw[r, 1])
-        else:
-            j = r
-            wgt = 1.0
+        tw = rrf[r, 1]
+        rrf[r, 1] = 0.0
+        j = np.int64(rri[r, 0])
+        if j < 0:
+            continue
+        wgt = np.float64(rrw[r, 1])
         a = acc[j]
         cand[nc] = j
         old[nc] = a
@@ -214,24 +249,26 @@ def _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_t
 def _push(b, j, chunks, cnext, bhead, btail, bfill, free, meta):
     """Append pixel ``j`` to bucket ``b`` (``meta[0]`` = number of free chunks on the ``free`` stack)."""
     t = btail[b]
-    if t < 0 or bfill[b] == chunks.shape[1]:
-        meta[0] -= 1
-        c = free[meta[0]]
+    f = bfill[b]
+    if t < 0 or f == chunks.shape[1]:
+        m = meta[0] - 1
+        meta[0] = m
+        c = free[m]
         cnext[c] = -1
         if t < 0:
             bhead[b] = c
         else:
             cnext[t] = c
         btail[b] = c
-        bfill[b] = 0
+        f = 0
         t = c
-    chunks[t, bfill[b]] = j
-    bfill[b] += 1
+    chunks[t, f] = j
+    bfill[b] = f + 1
 
 
 @njit(cache=True, nogil=True)
-def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_prev, cand, old, racc, rlist,
-            sums, ev, t0, t1, k, t_ref, lut, base, lki, lkw, use_tab, width, height, tau_us, floor, k_std, peak_frac,
+def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_prev, cand, old, rrf, rri, rrw,
+            rlist, sums, ev, evb, t0, t1, k, t_ref, lut, base, lki, lkw, use_tab, width, height, tau_us, floor, k_std, peak_frac,
             thr_prev, margin, ring, raw_sum, prefetch):
     """One window. ``sums`` = [n, S1, S2] over live pixels in accumulator units (updated in place).
 
@@ -242,10 +279,9 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
     s1 = sums[1]
     s2 = sums[2]
     if raw_sum:
-        nc = _scatter_raw(acc, cand, old, racc, rlist, ev, t0, lut, base, lki, lkw, use_tab, width, height,
-                          prefetch)
+        nc = _scatter_raw(acc, cand, old, rrf, rri, rrw, rlist, ev, evb, t0, lut, base, width, height, prefetch)
     else:
-        nc = _scatter(acc, cand, old, ev, t0, lut, base, lki, lkw, use_tab, width, height)
+        nc = _scatter(acc, cand, old, ev, evb, t0, lut, base, lki, lkw, use_tab, width, height)
     # running sums and new live pixels, once per touched pixel (not per event); the touched pixels' peak
     amax = 0.0
     for q in range(nc):
@@ -273,7 +309,11 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
     scale = math.exp(-(t1 - t_ref) / tau_us)
     while c >= 0:
         m = fill_last if c == last else chunks.shape[1]
+        for q in range(min(PREFETCH_BUCKET, m)):
+            _prefetch(acc, chunks[c, q])
         for q in range(m):
+            if q + PREFETCH_BUCKET < m:  # the dying pixels were last touched windows ago: out of cache
+                _prefetch(acc, chunks[c, q + PREFETCH_BUCKET])
             j = chunks[c, q]
             a = abs(np.float64(acc[j]))
             if a * scale <= floor:
@@ -406,6 +446,27 @@ def pack_lookup(lookup) -> np.ndarray:
 
 
 _EMPTY = np.zeros(0, dtype=EVENT_DTYPE)
+_NO_BYTES = np.zeros(0, dtype=np.uint8)
+HUGE_PAGE = 1 << 21
+
+
+def _bytes_of(ev: np.ndarray) -> np.ndarray:
+    """The events' bytes, for the scatters' prefetch (empty, so no prefetch, if they are not contiguous)."""
+    return ev.view(np.uint8) if ev.flags.c_contiguous and ev.shape[0] else _NO_BYTES
+
+
+def _hugepage_arrays(specs):
+    """Zeroed arrays ``[(shape, dtype), ...]`` carved from one 2 MB-aligned block (numpy advises the kernel
+    to back large blocks with transparent huge pages). Returns ``(block, arrays)``."""
+    sizes = [(int(np.prod(shape)) * np.dtype(dt).itemsize + 63) // 64 * 64 for shape, dt in specs]
+    block = np.zeros(sum(sizes) + HUGE_PAGE, dtype=np.uint8)
+    off = (-block.ctypes.data) % HUGE_PAGE
+    out = []
+    for (shape, dt), nb in zip(specs, sizes):
+        n = int(np.prod(shape)) * np.dtype(dt).itemsize
+        out.append(block[off:off + n].view(dt).reshape(shape))
+        off += nb
+    return block, out
 _NO_LKI = np.zeros((1, 2), dtype=np.int32)
 _NO_LKW = np.ones((1, 2), dtype=np.float32)
 
@@ -425,11 +486,16 @@ class FastDecay:
         self.btail = np.full(RING, -1, dtype=np.int32)
         self.bfill = np.zeros(RING, dtype=np.int32)
         self.meta = np.zeros(1, dtype=np.int64)
-        self.above = np.zeros(n, dtype=np.int32)
-        self.cand = np.zeros(n + 1, dtype=np.int32)  # one spare slot (see _scatter)
-        self.old = np.zeros(n + 1, dtype=np.float32)
-        self.racc = np.zeros(n, dtype=np.float64)  # per raw pixel, zero between windows
-        self.rlist = np.zeros(n + 1, dtype=np.int32)
+        # the per-pixel arrays in one block on 2 MB pages (fewer TLB misses on the scattered accesses)
+        self._block, arrs = _hugepage_arrays([
+            ((n,), np.float32), ((n_chunks, CHUNK), np.int32), ((n,), np.int32),
+            ((n + 1,), np.int32), ((n + 1,), np.float32),  # cand / old: one spare slot (see _scatter)
+            ((n + 1,), np.int32), ((n, 2), np.float64), ((n, 2), np.int32)])
+        self.acc, self.chunks, self.above, self.cand, self.old, self.rlist, self.rrf, self._rec = arrs
+        # one 16-byte record per raw pixel for the dense scatter: (rectified index int32, weight float32)
+        # then the window's time-weight sum (float64, zero between windows)
+        self.rri = self.rrf.view(np.int32)
+        self.rrw = self.rrf.view(np.float32)
         self.sums = np.zeros(3, dtype=np.float64)
         self._lk_src = None
         self._lki = self._lkw = None
@@ -463,10 +529,16 @@ class FastDecay:
 
     def _packed(self, lookup):
         if lookup is None:
+            if self._lk_src != "identity":
+                self.rri[:, 0] = np.arange(self.width * self.height, dtype=np.int32)
+                self.rrw[:, 1] = 1.0
+                self._lk_src = "identity"
             return _NO_LKI, _NO_LKW, False
-        if self._lk_src is None or self._lk_src[0] is not lookup[0] or self._lk_src[1] is not lookup[1]:
+        if not isinstance(self._lk_src, tuple) or self._lk_src[0] is not lookup[0] or self._lk_src[1] is not lookup[1]:
             rec = pack_lookup(lookup)
-            self._lki, self._lkw = rec, rec.view(np.float32)
+            self._rec[:] = rec
+            self._lki, self._lkw = self._rec, self._rec.view(np.float32)
+            self.rri[:, :2] = rec
             self._lk_src = (lookup[0], lookup[1])
         return self._lki, self._lkw, True
 
@@ -497,7 +569,8 @@ class FastDecay:
         raw = ev.shape[0] >= RAW_SUM_EVENTS_PER_PIXEL * max(self.n_live, 1000)
         pf = ev.shape[0] < PREFETCH_MAX_EVENTS_PER_PIXEL * max(self.n_live, 1000)
         out = _kernel(self.acc, self.chunks, self.cnext, self.bhead, self.btail, self.bfill, self.free,
-                      self.meta, self.above, self.n_above, self.cand, self.old, self.racc, self.rlist, self.sums, ev,
+                      self.meta, self.above, self.n_above, self.cand, self.old, self.rrf, self.rri, self.rrw,
+                      self.rlist, self.sums, ev, _bytes_of(ev),
                       np.int64(t0_us), np.int64(t1_us), np.int64(self.k), float(self.t_ref_us), lut, base, lki, lkw,
                       use, self.width, self.height, tau_us, float(floor), float(threshold_k), float(peak_fraction),
                       float(self.thr_prev), int(margin_px), RING, raw, pf)
