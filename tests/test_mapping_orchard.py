@@ -154,3 +154,11 @@ def test_eval_mapping_report_has_the_carved_and_the_voxelized_tables(monkeypatch
     assert row["method"] == lidar_label("vlp16") and row["beyond_area_m3"] > 0 and 0 < row["precision"] <= 1
     assert row["floor_depth_m"] >= 0.0 and row["volume_m3"] >= row["in_area_m3"]
     assert rep.data["methods"][lidar_label("vlp16")]["points_m3"] == pytest.approx(row["volume_m3"])
+
+
+def test_floor_depth_is_measured_from_the_grass_top_even_under_a_crown():
+    from evperiscope.eval.mapping import _floor_depth
+
+    w = World(trees=(Tree(0.0, 0.0),), grass=(GrassPatch(-5.0, 5.0, -5.0, 5.0, height_m=0.5),))
+    c = np.array([[0.5, 0.0, 0.45], [3.0, 3.0, 0.25], [8.0, 0.0, 0.05]])  # under the crown, open grass, outside
+    assert _floor_depth(w, c) == pytest.approx(np.mean([0.05, 0.25]))

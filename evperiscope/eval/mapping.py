@@ -332,8 +332,11 @@ def _floor_depth(world: World, c: np.ndarray) -> float:
     """Mean depth (m) below the grass top of the floor voxels' centres that lie in the grass field."""
     if not len(c) or not len(world.grass):
         return float("nan")
-    top = world.height_at(c[:, :2], grass=True)
-    g = world.in_grass(c[:, :2])
+    top = np.full(len(c), -np.inf)
+    for g in world.grass_array:  # the grass top only (height_at would give the crown top under a tree)
+        inside = (c[:, 0] >= g[0]) & (c[:, 0] <= g[1]) & (c[:, 1] >= g[2]) & (c[:, 1] <= g[3])
+        top = np.where(inside, np.maximum(top, g[4]), top)
+    g = np.isfinite(top)
     return float(np.mean(top[g] - c[g, 2])) if g.any() else float("nan")
 
 
