@@ -1,8 +1,11 @@
 """``evperiscope eval mapping``: the orchard row mapped by the UGV camera, the UGV LiDAR and the periscope.
 
-The UGV drives 35 m between two rows of trees (scene ``orchard``: 4 rows, 0.5 m
-grass on the floor) at 0.8 m/s. Each sensor is integrated into its own 0.1 m
-log-odds voxel map with free-space carving:
+The UGV drives 35 m between two rows of trees at 0.8 m/s. Scene ``orchard``
+(:func:`~evperiscope.sim.world.orchard_world`): a block of 16 rows 6 m apart (+-45 m, past the LiDAR's
+range) in a field of 0.5 m grass reaching 45 m beyond the area of interest (the four middle rows).
+Each sensor's returns build two maps: its voxelized returns (:class:`VoxelSet`: every 0.1 m voxel a
+return fell in, no carving, no clipping: the paper's protocol, ``points_*`` metrics) and a 0.1 m
+log-odds voxel map with free-space carving over the area of interest:
 
 * UGV LiDARs, each in its own map (``--lidar``; :data:`~evperiscope.sim.world_sensors.LIDAR_MODELS`),
   0.7 m above the ground, 10 Hz sweeps: ``vlp16`` (a typical ground-robot LiDAR, 16 channels over +-15 deg,

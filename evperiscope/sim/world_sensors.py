@@ -115,8 +115,9 @@ LIDAR_MODELS: dict[str, dict] = {
 
 * ``vlp16``: a typical ground-robot LiDAR (Velodyne VLP-16-like): 16 channels 2 deg apart over +-15 deg,
   0.2 deg azimuth steps (1800 per turn) at 10 Hz, 100 m range, 3 cm range noise.
-* ``os0-128``: the paper's UGV LiDAR (Ouster OS0-128-like): 128 channels over +-45 deg, 1024 per turn,
-  10 Hz, 40 m (its range on dark foliage), 1.5 cm.
+* ``os0-128``: the paper's UGV LiDAR (Ouster OS0-128-like): 128 channels evenly over its 90 deg vertical field
+  of view (+-45 deg), 1024 per turn at 10 Hz (of its 512/1024/2048 x 10/20 Hz modes), 40 m (its range on
+  foliage), 1.5 cm. One return per beam (first blade/surface), as a LIO map keeps.
 """
 
 
