@@ -14,6 +14,9 @@ tall grass of scene ``foliage``. Estimates of its trajectory:
 
 Each is compared with ground truth as ATE RMSE after a rigid SE(3) Umeyama
 alignment (no scale), the way ``evo_ape --align`` does.
+
+:class:`UgvPoseFilter` is what the navigation loop localizes with: the UGV's own
+wheel odometry + gyro fused with the periscope pose, the UAV VIO's drift a bias state.
 """
 
 from __future__ import annotations
