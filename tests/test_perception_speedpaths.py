@@ -292,3 +292,25 @@ def test_capture_is_the_snapshot_of_its_window_even_after_the_state_moves_on():
         np.testing.assert_array_equal(cap.image(), snap.image())
         assert int(np.abs(cap.u8().astype(int) - got.astype(int)).max()) <= 1  # after the scan: the sparse path
     assert not np.array_equal(pairs[0][0].val, pairs[1][0].val)
+
+
+def test_four_cluster_lloyd_is_the_general_one_bit_for_bit():
+    """The k = 4 Lloyd's (sums in registers) gives the general kernel's centroids, counts, inertia and
+    iteration count exactly: blobs of every spread, outlier radii on and off, tied (duplicate) seeds."""
+    from evperiscope.perception.cluster import _lloyd, _lloyd4
+
+    rng = np.random.default_rng(11)
+    for trial in range(120):
+        C = rng.uniform(20, 600, (4, 2))
+        n = int(rng.integers(0, 3000))
+        pts = np.round(C[rng.integers(0, 4, n)] + rng.normal(0, rng.uniform(1, 40), (n, 2))).astype(np.int32)
+        init = C + rng.normal(0, 6, C.shape)
+        if trial % 5 == 0:
+            init[1] = init[2]
+        radius = (0.0, 50.0, 8.0)[trial % 3]
+        iters = int(rng.integers(1, 12))
+        a, b = init.copy(), init.copy()
+        ra, rb = _lloyd(pts, a, radius, iters), _lloyd4(pts, b, radius, iters)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(ra[0], rb[0])
+        assert ra[1] == rb[1] and ra[2] == rb[2]

@@ -64,6 +64,95 @@ def _lloyd(pts, cent, radius, max_iter):
 
 
 @njit(cache=True, nogil=True)
+def _lloyd4(pts, cent, radius, max_iter):
+    """:func:`_lloyd` for k = 4 (the quadrotor), same arithmetic in the same order: the centroids and
+    the per-cluster sums stay in registers (no read-modify-write of ``counts[c]`` per pixel)."""
+    n = pts.shape[0]
+    r2 = radius * radius if radius > 0 else 1e300
+    counts = np.zeros(4, dtype=np.int64)
+    inertia = 0.0
+    it = 0
+    for it in range(max_iter):
+        c0x = cent[0, 0]
+        c0y = cent[0, 1]
+        c1x = cent[1, 0]
+        c1y = cent[1, 1]
+        c2x = cent[2, 0]
+        c2y = cent[2, 1]
+        c3x = cent[3, 0]
+        c3y = cent[3, 1]
+        n0 = n1 = n2 = n3 = 0
+        x0 = x1 = x2 = x3 = 0.0
+        y0 = y1 = y2 = y3 = 0.0
+        inertia = 0.0
+        for i in range(n):
+            px = np.float64(pts[i, 0])
+            py = np.float64(pts[i, 1])
+            best = 1e300
+            bc = -1  # (as in _lloyd: none nearer than 1e300 counts as the last cluster, index -1)
+            dx = px - c0x
+            dy = py - c0y
+            d = dx * dx + dy * dy
+            if d < best:
+                best = d
+                bc = 0
+            dx = px - c1x
+            dy = py - c1y
+            d = dx * dx + dy * dy
+            if d < best:
+                best = d
+                bc = 1
+            dx = px - c2x
+            dy = py - c2y
+            d = dx * dx + dy * dy
+            if d < best:
+                best = d
+                bc = 2
+            dx = px - c3x
+            dy = py - c3y
+            d = dx * dx + dy * dy
+            if d < best:
+                best = d
+                bc = 3
+            if best > r2:
+                continue
+            if bc == 0:
+                n0 += 1
+                x0 += px
+                y0 += py
+            elif bc == 1:
+                n1 += 1
+                x1 += px
+                y1 += py
+            elif bc == 2:
+                n2 += 1
+                x2 += px
+                y2 += py
+            else:
+                n3 += 1
+                x3 += px
+                y3 += py
+            inertia += best
+        counts[0] = n0
+        counts[1] = n1
+        counts[2] = n2
+        counts[3] = n3
+        sx = (x0, x1, x2, x3)
+        sy = (y0, y1, y2, y3)
+        moved = 0.0
+        for c in range(4):
+            if counts[c] > 0:
+                nx = sx[c] / counts[c]
+                ny = sy[c] / counts[c]
+                moved = max(moved, abs(nx - cent[c, 0]) + abs(ny - cent[c, 1]))
+                cent[c, 0] = nx
+                cent[c, 1] = ny
+        if moved < 1e-3:
+            break
+    return counts, inertia, it + 1
+
+
+@njit(cache=True, nogil=True)
 def _kmeanspp(pts, k, uniforms):
     """k-means++ seeding driven by pre-drawn uniforms (deterministic for a seeded RNG)."""
     n = pts.shape[0]
@@ -123,13 +212,14 @@ def kmeans(points: np.ndarray, k: int, init: np.ndarray | None, outlier_radius_p
     pts = np.ascontiguousarray(points)
     if init is not None and np.all(np.isfinite(init)):
         cent = np.array(init, dtype=np.float64).reshape(k, 2)
-        counts, inertia, it = _lloyd(pts, cent, float(outlier_radius_px), int(max_iter))
+        lloyd = _lloyd4 if k == 4 else _lloyd
+        counts, inertia, it = lloyd(pts, cent, float(outlier_radius_px), int(max_iter))
         return Clusters(cent, counts, float(inertia), int(it), True)
     rng = rng if rng is not None else np.random.default_rng(0)
     best = None
     for _ in range(max(1, restarts)):
         cent = _kmeanspp(pts, k, rng.random(k))
-        counts, inertia, it = _lloyd(pts, cent, 0.0, max(int(max_iter), 10))
+        counts, inertia, it = (_lloyd4 if k == 4 else _lloyd)(pts, cent, 0.0, max(int(max_iter), 10))
         if best is None or inertia < best.inertia:
             best = Clusters(cent, counts, float(inertia), int(it), False)
     return best
