@@ -99,11 +99,12 @@ def _prefetch_stream(typingctx, arr, idx):
 PREFETCH_EVENTS = 192
 """Events ahead that the scatters prefetch (one line per 4 events, non-temporal)."""
 
-PREFETCH_RECORD = 24
-PREFETCH_ACC = 8
+PREFETCH_RECORD = 64
+PREFETCH_ACC = 24
 """Events (raw pixels) ahead whose raw-pixel record / accumulator are prefetched in the scatters. The
 isolated pixels (sensor noise, sparse rims) miss the caches; the out-of-order window alone overlaps too
-few of them."""
+few of them. (Same-run kernel A/B, 1-20 Mev/s: 64 / 24 ahead is 10-15 % faster than 24 / 8; a miss here
+costs more than 100 ns, several events' work.)"""
 PREFETCH_MAX_EVENTS_PER_PIXEL = 4
 """From this many events per live pixel on, the raw-pixel pre-sum prefetches nothing per event: its few
 raw pixels stay in cache, and the prefetch's own work (about 1 ns per event) would be the larger cost."""
