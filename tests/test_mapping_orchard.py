@@ -127,6 +127,10 @@ def test_orchard_run_carved_map_is_inside_its_voxelized_returns_and_far_returns_
     assert r["points_aoi_m3"] >= r["volume_m3"] - 1e-9
     assert r["points_beyond_m3"] > 0 and r["points_reach_m"] > 4.0  # the LiDAR maps past the area of interest
     assert r["points_tree_m3"] > r["tree_m3"]  # it also sees the tree at y = 12 m, outside the area
+    assert r["points_tree_recall"] >= r["tree_recall"] > 0  # carving only removes voxels from the returns
+    assert r["points_surface_recall"] >= r["surface_recall"] > 0
+    grid = cloud.occupied_in(m)
+    assert grid.sum() * 1e-3 == pytest.approx(r["points_aoi_m3"]) and not (m.occupied() & ~grid).any()
     for name in (n, "UGV Camera", "EVPeriscope (truth)"):
         q = res[name]
         assert 0.0 < q["points_precision"] <= 1.0

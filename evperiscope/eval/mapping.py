@@ -139,6 +139,14 @@ class VoxelSet:
     def centers(self) -> np.ndarray:
         return self.origin + (self.indices() + 0.5) * self.voxel_m
 
+    def occupied_in(self, m: VoxelMap) -> np.ndarray:
+        """Boolean grid of ``m``'s shape: the voxels of this set inside ``m`` (same origin and voxel size)."""
+        out = np.zeros(m.shape, dtype=bool)
+        idx = self.indices()
+        idx = idx[np.all((idx >= 0) & (idx < np.array(m.shape)), axis=1)]
+        out[idx[:, 0], idx[:, 1], idx[:, 2]] = True
+        return out
+
 
 def solid_sdf(world: World, pts: np.ndarray, grass: bool = True, ground: bool = True,
               trees: bool = True) -> np.ndarray:
@@ -286,6 +294,9 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
                   "tree_recall": float(np.count_nonzero(occ & tree_surface) / max(1, tree_surface.sum())),
                   "surface_recall": float(np.count_nonzero(occ & all_surface) / max(1, all_surface.sum()))}
         out[n].update(_cloud_metrics(world, clouds[n], m, half))
+        in_area = clouds[n].occupied_in(m)
+        out[n]["points_tree_recall"] = float(np.count_nonzero(in_area & tree_surface) / max(1, tree_surface.sum()))
+        out[n]["points_surface_recall"] = float(np.count_nonzero(in_area & all_surface) / max(1, all_surface.sum()))
     out["_meta"] = {"frames": n_frames, "lidar_scans": n_lidar, "drive_s": k * dt, "timings_s": timings,
                     "ugv_pose": ugv_pose, "n_trees": len(world.trees), "area_of_interest": tuple(world.bounds),
                     "lio_rmse_m": float(np.sqrt(np.mean(np.square(lio_err)))) if lio_err else None,
@@ -422,7 +433,7 @@ def run(args) -> Report:
                    "no carving, no area clipping)",
                    ["method", "volume_m3", "paper_m3", "tree_m3", "crown_top_m3", "floor_m3", "floor_area_m2",
                     "floor_voxels_per_column", "floor_depth_m", "precision", "in_area_m3", "in_area_precision",
-                    "beyond_area_m3", "reach_99pct_m"])
+                    "tree_recall", "surface_recall", "beyond_area_m3", "reach_99pct_m"])
     for n in [lidar_label(x) for x in lidars] + list(ORDER):
         r = res[n]
         paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
@@ -430,7 +441,7 @@ def run(args) -> Report:
         t2.add(n, r["points_m3"], paper, r["points_tree_m3"], r["points_crown_top_m3"], r["points_floor_m3"],
                r["points_floor_area_m2"], _per_column(r["points_floor_m3"], r["points_floor_area_m2"], args.voxel),
                r["points_floor_depth_m"], r["points_precision"], r["points_aoi_m3"], r["points_aoi_precision"],
-               r["points_beyond_m3"], r["points_reach_m"])
+               r["points_tree_recall"], r["points_surface_recall"], r["points_beyond_m3"], r["points_reach_m"])
     cam = res["UGV Camera"]["volume_m3"]
     ratios = {k: res[f"EVPeriscope ({k})"]["volume_m3"] / cam if cam else float("nan")
               for k in ("fixed", "estimated", "fused")}
@@ -446,6 +457,7 @@ def run(args) -> Report:
                      f"each side), grass field {args.field_margin:g} m beyond the area of interest "
                      f"{meta['area_of_interest']} (the carved maps cover that area only)")
     rep.notes.append("voxelized returns: in_area = inside the carved maps' box, beyond_area = outside it; "
+                     "tree/surface recall as for the carved map, from the voxels in the area; "
                      "reach_99pct_m = 99th percentile of the voxels' distance from the drive line; floor_depth_m = "
                      "mean depth of the floor voxels below the grass top; precision = share touching a true solid")
     rep.notes.append("tree_m3 = occupied voxels touching a trunk or crown (crown_top_m3: those above the crown "
