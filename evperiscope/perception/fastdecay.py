@@ -47,7 +47,7 @@ from ..events import EVENT_DTYPE
 from .decay import RENORM_TAUS, DecaySnapshot
 
 RING = 1024
-"""Death buckets (windows); longer lifetimes are re-examined every RING windows."""
+"""Death buckets (windows, a power of two); longer lifetimes are re-examined every RING windows."""
 CHUNK = 64
 """Pixels per bucket chunk."""
 RAW_SUM_EVENTS_PER_PIXEL = 1
@@ -276,6 +276,8 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
     Returns (n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full_scan).
     """
     w_us = float(t1 - t0)
+    rmask = ring - 1  # ring is a power of two: d % ring = d & rmask (d > 0)
+    inv_w = 1.0 / width
     n_live = int(sums[0])
     s1 = sums[1]
     s2 = sums[2]
@@ -298,7 +300,7 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
             d = _death_window(an, t_ref, t1, k, w_us, tau_us, floor, ring)
             if d <= k:
                 d = k + 1
-            _push(d % ring, j, chunks, cnext, bhead, btail, bfill, free, meta)
+            _push(d & rmask, j, chunks, cnext, bhead, btail, bfill, free, meta)
     # empty this window's death bucket
     b = k % ring
     c = bhead[b]
@@ -326,7 +328,7 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
                 d = _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring)
                 if d <= k:
                     d = k + 1
-                _push(d % ring, j, chunks, cnext, bhead, btail, bfill, free, meta)
+                _push(d & rmask, j, chunks, cnext, bhead, btail, bfill, free, meta)
         nc_ = cnext[c]
         free[meta[0]] = c
         meta[0] += 1
@@ -379,7 +381,7 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
             if acc[j] != 0.0 and np.float64(acc[j]) * scale > thr:
                 above[na] = j
                 na += 1
-                v = j // width
+                v = np.int64((j + 0.5) * inv_w)  # = j // width (exact for j < 2^31), no idiv
                 u = j - v * width
                 u0 = min(u0, u)
                 u1 = max(u1, u)
@@ -394,7 +396,7 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
             if np.float64(a) * scale > thr:
                 above[na] = j
                 na += 1
-                v = j // width
+                v = np.int64((j + 0.5) * inv_w)  # = j // width (exact for j < 2^31), no idiv
                 u = j - v * width
                 u0 = min(u0, u)
                 u1 = max(u1, u)
@@ -409,7 +411,7 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
     roi = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
     for q in range(na):
         j = above[q]
-        v = j // width
+        v = np.int64((j + 0.5) * inv_w)  # = j // width (exact for j < 2^31), no idiv
         u = j - v * width
         roi[v - y0, u - x0] = 255
     return n_live, mean, std, vmax, thr, na, x0, y0, roi, full
