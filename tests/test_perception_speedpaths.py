@@ -314,3 +314,16 @@ def test_four_cluster_lloyd_is_the_general_one_bit_for_bit():
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(ra[0], rb[0])
         assert ra[1] == rb[1] and ra[2] == rb[2]
+
+
+def test_segment_point_offset_is_the_numpy_add():
+    """clean_roi's int64 offset of (N, 2) int32 points equals ``pts + (x0, y0)`` (no carry between u and v)."""
+    from evperiscope.perception.segment import _offset
+
+    rng = np.random.default_rng(4)
+    for n, hi in ((0, 10), (1, 10), (4057, 700), (500, 40000)):
+        pts = rng.integers(0, hi, (n, 2)).astype(np.int32)
+        for x0, y0 in ((0, 7), (13, 0), (639, 479), (30000, 20000)):
+            got = _offset(pts, x0, y0)
+            assert got.dtype == np.int32 and got.shape == pts.shape
+            np.testing.assert_array_equal(got, pts + np.array([x0, y0], dtype=np.int32))

@@ -8,6 +8,7 @@ margin as wide as the kernels), which gives the same mask as on the full image.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, field
 
 import cv2
@@ -149,8 +150,19 @@ def clean_roi(roi: np.ndarray, x0: int, y0: int, thr: float, n_above: int, width
         return Segmentation(width, height, thr, n_above, empty, roi, x0, y0)
     pts = pts.reshape(-1, 2)
     if x0 or y0:
-        pts = pts + np.array([x0, y0], dtype=np.int32)
+        pts = _offset(pts, x0, y0)
     return Segmentation(width, height, thr, n_above, pts, roi, x0, y0)
+
+
+_LITTLE = sys.byteorder == "little"
+
+
+def _offset(pts: np.ndarray, x0: int, y0: int) -> np.ndarray:
+    """``pts + (x0, y0)`` for (N, 2) int32 points, as one int64 add per point: numpy's add over rows of
+    two is ~4 ns a row (19 us for 4000 points), this ~2 us. Exact: u + x0 < 2^31, so no carry into v."""
+    if _LITTLE and pts.flags.c_contiguous and 0 <= x0 and 0 <= y0:
+        return (pts.view(np.int64) + np.int64(int(x0) + (int(y0) << 32))).view(np.int32)
+    return pts + np.array([x0, y0], dtype=np.int32)
 
 
 __all__ = ["Segmentation", "segment", "clean_roi", "roi_margin", "threshold", "PEAK_FRACTION"]
