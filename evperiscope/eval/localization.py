@@ -21,11 +21,13 @@ def add_arguments(p) -> None:
                    help="EVPeriscope's relative pose from the event pipeline in the full closed loop (control's fly: "
                         "event simulator + pipeline + mission, UGV driven round the loop at 0.35 m/s; ~2 CPU-min "
                         "per simulated minute) instead of the Table-I-sized noise model")
+    p.add_argument("--gains", choices=("field", "wind", "gust"), default="gust",
+                   help="--closed-loop: the UAV controller's gain preset (default gust, as eval navigation)")
 
 
 def run(args) -> Report:
     closed = bool(getattr(args, "closed_loop", False))
-    res = run_loop_closed(seed=args.seed) if closed else run_loop(seed=args.seed)
+    res = run_loop_closed(seed=args.seed, gains=args.gains) if closed else run_loop(seed=args.seed)
     m = evaluate(res)
     rep = Report("evperiscope eval localization: UGV loop through tall grass (foliage)"
                  + (", closed loop (relative pose from the event pipeline)" if closed else
@@ -42,7 +44,7 @@ def run(args) -> Report:
         rep.notes.append(f"closed loop: the EVPeriscope rows use the simulator's UAV VIO and the pipeline's T_cam_body "
                          f"({100 * meta['pipeline_pose_frac']:.0f} % of samples had a pipeline pose); UAV tracking "
                          f"{ft.get('rmse_pos_m', float('nan')):.3f} m / {ft.get('rmse_yaw_deg', float('nan')):.2f} deg; "
-                         f"wind {meta['wind_mph']:.1f} mph; loop {'completed' if meta['completed'] else 'NOT completed'}")
+                         f"wind {meta['wind_mph']:.1f} mph; {meta.get('gains', 'field')} gains; loop {'completed' if meta['completed'] else 'NOT completed'}")
         rep.notes.append("the UGV's own sensors (VIO, LiDAR odometry, GPS) are the error models of "
                          "evperiscope/sim/world_sensors.py")
     else:

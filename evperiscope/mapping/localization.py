@@ -206,7 +206,7 @@ class _TeleopLoop:
 
 
 def run_loop_closed(seed: int = 0, speed_mps: float = 0.35, duration_s: float = 110.0,
-                    lidar_rate_hz: float = 5.0) -> dict:
+                    lidar_rate_hz: float = 5.0, gains: str = "gust") -> dict:
     """:func:`run_loop` with EVPeriscope's relative pose from the event pipeline, in closed loop.
 
     Control's ``fly`` runs scenario ``foliage`` (event simulator with 10-15 mph wind, UAV VIO; pipeline;
@@ -214,22 +214,29 @@ def run_loop_closed(seed: int = 0, speed_mps: float = 0.35, duration_s: float = 
     pose, at ``speed_mps``: the UAV's planar command limit is 0.5 m/s). The EVPeriscope sources are the
     simulator's UAV VIO re-expressed in the UGV frame through the pipeline's ``T_cam_body`` (position, yaw;
     roll/pitch from the VIO) or through the fixed setpoint. The UGV's own sensors are the same models as
-    :func:`run_loop`. Same return shape as :func:`run_loop`.
+    :func:`run_loop`. ``gains``: the UAV controller's preset (control's ``with_gains``; default gust, as
+    ``eval navigation``). Same return shape as :func:`run_loop`.
     """
+    import dataclasses
+
+    from ..config import Config
     from ..control.closed_loop import fly
+    from ..control.controller import with_gains
     from ..runtime import RunControl
 
     world = World.scene("foliage")
     control = RunControl()
     drv = _TeleopLoop(world, seed, speed_mps, lidar_rate_hz, control)
     wind = float(np.random.default_rng(seed).uniform(10, 15)) * 0.44704
+    cfg = Config()
+    cfg = dataclasses.replace(cfg, control=with_gains(cfg.control, gains))
     summary = fly("foliage", seed=seed, duration_s=duration_s, ugv_driver=drv, sim_kwargs={"wind_mps": wind},
-                  control=control)
+                  control=control, config=cfg)
     res = {k: np.asarray(v) for k, v in drv.out.items()}
     res["meta"] = {"vio_lost_frac": float(np.mean(drv.lost)) if drv.lost else 0.0,
                    "lidar_structure_frac": float(np.mean(drv.structure)) if drv.structure else float("nan"),
                    "duration_s": float(res["t"][-1]) if len(res["t"]) else 0.0,
-                   "loop_length_m": drv.driver.length_m, "closed_loop": True, "wind_mph": wind / 0.44704,
+                   "loop_length_m": drv.driver.length_m, "closed_loop": True, "wind_mph": wind / 0.44704, "gains": gains,
                    "completed": bool(control.stopped), "pipeline_pose_frac": drv.est_valid / max(1, drv.samples),
                    "uav_in_crown_frac": drv.uav_in_crown / max(1, drv.samples),
                    "fly_tracking": summary.get("tracking"), "realtime_factor": summary.get("realtime_factor"),
