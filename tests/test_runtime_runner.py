@@ -105,6 +105,7 @@ def test_run_control_pause_step_config_and_seek_from_another_thread(events):
     assert len(rec.frames) == 3
     ctl.submit_config(Config().replace(perception={"tau_ms": 15.0}))
     ctl.step_once()
+    deadline = time.time() + 10  # its own wait: the first steps may have used most of the first one (cold, loaded)
     while len(rec.frames) < 4 and time.time() < deadline:
         time.sleep(0.01)
     assert rec.configs and "perception.tau_ms" in rec.configs[0][1]
