@@ -594,8 +594,23 @@ class FastDecay:
 
     def capture(self) -> "CapturedDecay":
         """S now, as a copy of the accumulator (one memcpy): the pixel scan of :meth:`snapshot` is done
-        later, when ``idx`` / ``val`` are first read (a viewer's worker thread, off the run loop)."""
-        return CapturedDecay(self.width, self.height, self.acc.copy(), self._scale())
+        later, when ``idx`` / ``val`` are first read (a viewer's worker thread, off the run loop).
+
+        The copy goes into a buffer handed back by an earlier capture's :meth:`CapturedDecay.release`
+        when there is one (a viewer that is done with its captures: no fresh 1.2 MB allocation and its
+        page faults per window), else into a new array. A capture nobody releases is an ordinary copy."""
+        pool = self.__dict__.get("_capture_pool")
+        if pool is None:
+            pool = self.__dict__.setdefault("_capture_pool", [])
+        try:
+            buf = pool.pop()
+        except IndexError:
+            buf = np.empty_like(self.acc)
+        np.copyto(buf, self.acc)
+        return CapturedDecay(self.width, self.height, buf, self._scale(), pool=pool)
+
+
+_CAPTURE_POOL_MAX = 8  # released capture buffers kept per state (a viewer's queue holds a few)
 
 
 def _snapshot_of(width: int, height: int, acc: np.ndarray, scale: float) -> DecaySnapshot:
@@ -606,18 +621,37 @@ def _snapshot_of(width: int, height: int, acc: np.ndarray, scale: float) -> Deca
 
 class CapturedDecay:
     """A copied decay state whose non-zero pixels (``idx``, ``val``, as :class:`DecaySnapshot`) are
-    found on first use; ``image()`` gives the dense (H, W) float32 image."""
+    found on first use; ``image()`` gives the dense (H, W) float32 image.
 
-    def __init__(self, width: int, height: int, acc: np.ndarray, scale: float) -> None:
+    :meth:`release` hands the copy back to the state it came from (for the next
+    :meth:`FastDecay.capture`); a released capture must not be used again."""
+
+    def __init__(self, width: int, height: int, acc: np.ndarray, scale: float, pool: list | None = None) -> None:
         self.width, self.height = int(width), int(height)
         self._acc, self._scale = acc, float(scale)
         self._snap: DecaySnapshot | None = None
+        self._pool = pool
+        self._released = False
 
     def _resolve(self) -> DecaySnapshot:
         if self._snap is None:
+            if self._released:
+                raise RuntimeError("this CapturedDecay was released")
             self._snap = _snapshot_of(self.width, self.height, self._acc, self._scale)
-            self._acc = None  # the copy is no longer needed
+            self._give_back()  # the copy is no longer needed
         return self._snap
+
+    def _give_back(self) -> None:
+        acc, self._acc = self._acc, None
+        if acc is not None and self._pool is not None and len(self._pool) < _CAPTURE_POOL_MAX:
+            self._pool.append(acc)
+
+    def release(self) -> None:
+        """The caller is done with this capture: its copy goes back to the state's buffer pool. Reading
+        ``idx`` / ``val`` / ``image()`` / ``u8()`` afterwards raises (unless they were read before)."""
+        if not self._released:
+            self._released = True
+            self._give_back()
 
     @property
     def idx(self) -> np.ndarray:
@@ -634,6 +668,8 @@ class CapturedDecay:
         """The (H, W) uint8 image scaled to 0 .. its maximum, straight from the copied accumulator (the
         global time scale cancels in that normalisation, so no pixel scan): what a viewer draws."""
         if self._acc is None:  # already scanned: from the sparse pixels
+            if self._released:
+                raise RuntimeError("this CapturedDecay was released")
             snap = self._snap
             u8 = np.zeros(self.width * self.height, np.uint8) if out is None else out.reshape(-1)
             u8.fill(0)

@@ -113,13 +113,16 @@ _PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 _PNG_END = _png_chunk(b"IEND", b"")
 
 
-def encode_mask(mask: np.ndarray) -> bytes:
+def encode_mask(mask) -> bytes:
     """A 1-bit greyscale PNG of ``mask > 0`` (lossless; about 0.1 ms and under 1 kB for a 640 x 480 mask).
 
     The rows are bit-packed by numpy and deflated with zlib's run-length
     strategy (a mask is mostly long runs of zeros): about 3x faster than
-    OpenCV's bilevel PNG writer for the same pixels.
+    OpenCV's bilevel PNG writer for the same pixels. ``mask`` may also be a
+    :class:`MaskBox` (:func:`mask_source`): the same PNG, only the box is packed.
     """
+    if isinstance(mask, MaskBox):
+        return mask.png()
     m = np.asarray(mask)
     if m.ndim != 2:
         raise ValueError(f"a mask is a 2D array, got shape {m.shape}")
@@ -127,10 +130,58 @@ def encode_mask(mask: np.ndarray) -> bytes:
     bits = np.packbits(m > 0, axis=1)  # 1 = white, MSB first (the PNG bit order)
     rows = np.zeros((h, bits.shape[1] + 1), np.uint8)  # a filter byte (0: none) before each row
     rows[:, 1:] = bits
+    return _png_1bit(rows, w, h)
+
+
+def _png_1bit(rows: np.ndarray, w: int, h: int) -> bytes:
     z = zlib.compressobj(1, zlib.DEFLATED, 15, 9, zlib.Z_RLE)
     data = z.compress(rows) + z.flush()
     return (_PNG_MAGIC + _png_chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 1, 0, 0, 0, 0))
             + _png_chunk(b"IDAT", data) + _PNG_END)
+
+
+class MaskBox:
+    """A window's mask as its foreground box: ``roi`` (h, w) at (``x0``, ``y0``) in a ``width`` x
+    ``height`` image, zero elsewhere. :meth:`png` is :func:`encode_mask` of the dense mask, byte for
+    byte, without building or scanning the dense image."""
+
+    __slots__ = ("roi", "x0", "y0", "width", "height")
+
+    def __init__(self, roi: np.ndarray | None, x0: int, y0: int, width: int, height: int) -> None:
+        self.roi, self.x0, self.y0, self.width, self.height = roi, int(x0), int(y0), int(width), int(height)
+
+    def dense(self) -> np.ndarray:
+        m = np.zeros((self.height, self.width), np.uint8)
+        if self.roi is not None and self.roi.size:
+            h, w = self.roi.shape
+            m[self.y0:self.y0 + h, self.x0:self.x0 + w] = self.roi
+        return m
+
+    def png(self) -> bytes:
+        W, H = self.width, self.height
+        rows = np.zeros((H, (W + 7) // 8 + 1), np.uint8)  # filter byte 0, then the packed row
+        roi = self.roi
+        if roi is not None and roi.size:
+            h, w = roi.shape
+            b0, b1 = self.x0 // 8, (self.x0 + w + 7) // 8
+            tmp = np.zeros((h, 8 * (b1 - b0)), bool)
+            off = self.x0 - 8 * b0
+            np.greater(roi, 0, out=tmp[:, off:off + w])
+            rows[self.y0:self.y0 + h, 1 + b0:1 + b1] = np.packbits(tmp, axis=1)
+        return _png_1bit(rows, W, H)
+
+
+def mask_source(result):
+    """What :func:`encode_mask` needs of a window result's mask, taken now: a :class:`MaskBox` with a copy
+    of the pipeline's foreground box when the dense mask was not built yet (no 300 kB image on the run
+    loop's thread), else the dense ``result.mask`` (None without one)."""
+    seg = getattr(result, "_segmentation", None)
+    if getattr(result, "_mask", None) is None and seg is not None and all(
+            hasattr(seg, a) for a in ("roi", "x0", "y0", "width", "height")):
+        roi = seg.roi
+        if roi is None or (isinstance(roi, np.ndarray) and roi.ndim == 2):
+            return MaskBox(None if roi is None else roi.copy(), seg.x0, seg.y0, seg.width, seg.height)
+    return getattr(result, "mask", None)
 
 
 class DecayJpeg:

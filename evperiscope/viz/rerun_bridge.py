@@ -63,7 +63,7 @@ from ..geometry import QuadGeometry, euler_zyx_from_rot, quat_xyzw_from_rot
 from ..observe import Frame, Observer, RunInfo
 from . import paths as P
 from .imaging import (DecayJpeg, colormap_decay, decay_source, decay_u8, decay_u8_from,  # noqa: F401
-                      encode_decay, encode_decay_u8, encode_mask)
+                      encode_decay, encode_decay_u8, encode_mask, mask_source)
 
 APP_ID = "evperiscope"
 STATE_NAMES = ("x", "y", "z", "roll", "pitch", "yaw", "vx", "vy", "vz", "wx", "wy", "wz")
@@ -196,6 +196,16 @@ def covariance_ellipsoids(cov3: np.ndarray, n_sigma: float = 3.0) -> tuple[np.nd
     return n_sigma * np.sqrt(w), q
 
 
+def _project_rectified2(camera, pts: np.ndarray) -> np.ndarray:
+    """``camera.project_rectified`` of points in front of the camera (z > 0), the same arithmetic in
+    Python floats (no np.errstate / stack: a few us instead of ~30 us for the yaw arrow's two points)."""
+    K = getattr(camera, "K_rect", None)
+    if K is None:
+        return camera.project_rectified(pts)
+    fx, cx, fy, cy = float(K[0, 0]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
+    return np.array([[fx * x / z + cx, fy * y / z + cy] for x, y, z in pts.tolist()])
+
+
 def yaw_arrow(result: Any, camera, geometry: QuadGeometry, length_m: float | None = None):
     """(origin (2,), vector (2,)) in rectified pixels, or None.
 
@@ -208,7 +218,7 @@ def yaw_arrow(result: Any, camera, geometry: QuadGeometry, length_m: float | Non
         T = np.asarray(T, dtype=float)
         pts = (T[:3, :3] @ np.array([[0.0, 0, 0], [L, 0, 0]]).T).T + T[:3, 3]
         if np.all(pts[:, 2] > 1e-3):
-            uv = camera.project_rectified(pts)
+            uv = _project_rectified2(camera, pts)
             if np.all(np.isfinite(uv)):
                 oc = getattr(result, "ordered_centroids", None)
                 origin = uv[0]
@@ -224,6 +234,26 @@ def yaw_arrow(result: Any, camera, geometry: QuadGeometry, length_m: float | Non
     c = oc.mean(axis=0)
     front = 0.5 * (oc[0] + oc[1])
     return c, 2.0 * (front - c)
+
+
+class _TimedLog:
+    """``rec.log`` for one window: the recording's time for this thread is set on the first call only
+    (setting both timelines costs ~20 us in the SDK, and most windows log nothing with ``rr.log``)."""
+
+    __slots__ = ("obs", "t_us", "window", "done")
+
+    def __init__(self, obs: "RerunObserver", t_us: int, window: int) -> None:
+        self.obs, self.t_us, self.window, self.done = obs, t_us, window, False
+
+    def touch(self) -> None:
+        if not self.done:
+            self.obs._set_time(self.t_us, self.window)
+            self.done = True
+
+    def log(self, *args, **kwargs) -> None:
+        if not self.done:
+            self.touch()
+        self.obs.rec.log(*args, **kwargs)
 
 
 class _Columns:
@@ -599,8 +629,8 @@ class RerunObserver(Observer):
         r = frame.result
         t_us, wi = int(r.t1_us), int(r.index)
         self._last_t_us, self._last_window = t_us, wi
-        self._set_time(t_us, wi)
-        rec = self.rec
+        # the thread's time is set on the first rr.log of this window (most windows log rows only)
+        rec = _TimedLog(self, t_us, wi)
         images = self._n % self.image_every == 0
         self._n += 1
 
@@ -689,6 +719,8 @@ class RerunObserver(Observer):
                 self._col(f"{P.ERROR}/attitude").add(t_us, wi, s=list(ea * _DEG))
 
         extra = frame.extra or {}
+        if extra:
+            rec.touch()  # the map layer and log_voxels log with the thread's time
         # the control set point (closed loop): a series beside the position and a 3D marker
         tgt = extra.get("target")
         if tgt is not None and hasattr(tgt, "z_m"):
@@ -716,7 +748,7 @@ class RerunObserver(Observer):
         if images:
             # the pipeline builds its images lazily and may recycle them after this call:
             # materialise them here, encode and log them on the worker
-            src, mask = decay_source(r), getattr(r, "mask", None)
+            src, mask = decay_source(r), mask_source(r)
             if self._img_queue is not None:
                 self._img_queue.put((t_us, wi, r, src, mask))  # waits while the worker is 4 windows behind
             else:
@@ -765,6 +797,9 @@ class RerunObserver(Observer):
         """Encode one window's images and 2D overlays into the pending rows (sent by :meth:`_send_images`)."""
         cols = self._img_cols
         blob = self._jpeg.encode(src)
+        release = getattr(src, "release", None)  # a capture of this observer's own: its buffer goes back
+        if release is not None:
+            release()
         if blob is not None:
             cols[P.DECAY].add(t_us, wi, b=blob, m="image/jpeg")
         if mask is not None:
