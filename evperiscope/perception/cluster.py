@@ -234,6 +234,15 @@ RIM_GAP_PX = 2.0
 RIM_WALK_FRAC = 0.3
 """The rim walk goes at most this share of the radius (+3 px) beyond the mask."""
 RIM_MAX_BINS = 128
+RIM_RETREAT_PX = 1.5
+"""Small discs: each rim envelope point first steps back up to this far inside the mask while the decay is
+below the walk's level (the mask's extra 3 x 3 dilation puts its boundary up to 1.4 px beyond the events;
+where a body part or the neighbour's half-plane cuts a small disc's rim by less than the inlier band, that
+ring shifts the circle away from the cut: +0.23 px, 3 % of the hub spacing, at 6 m)."""
+RIM_RETREAT_R0_PX = 6.0
+RIM_RETREAT_R1_PX = 12.0
+"""The step back is ``RIM_RETREAT_PX`` for an envelope of median radius <= R0, none from R1 (px; larger
+discs' cuts lie outside the band, and there the step back only adds noise)."""
 _NO_ACC = np.zeros(1, dtype=np.float32)
 
 
@@ -335,7 +344,7 @@ def _kasa(xs, ys, sel, ox, oy):
 
 
 @njit(cache=True, nogil=True)
-def _extend_envelope(c, cent, sv, acc, img_w, img_h, level, hx, hy, hd, hb):
+def _extend_envelope(c, cent, sv, acc, img_w, img_h, level, hx, hy, hd, hb, retreat=0.0):
     """Walk each envelope point of cluster ``c`` outward while the decay stays above ``level``.
 
     The mask's threshold (mean + k std of the whole image) eats into the rim of a disc whose
@@ -343,7 +352,8 @@ def _extend_envelope(c, cent, sv, acc, img_w, img_h, level, hx, hy, hd, hb):
     not where they drop below the global threshold. Steps of 0.5 px along the ray from the
     centroid; gaps up to ``RIM_GAP_PX`` (holes of the undistortion table) are crossed; a walk
     that reaches another cluster's half-plane stops there, one that leaves the image or
-    runs more than ``RIM_WALK_FRAC`` of the radius (+3 px) drops its bin.
+    runs more than ``RIM_WALK_FRAC`` of the radius (+3 px) drops its bin. ``retreat`` > 0: a point
+    first steps back (0.5 px steps, at most that far) to where the decay is above ``level``.
     """
     k = cent.shape[0]
     ox = cent[c, 0]
@@ -354,9 +364,20 @@ def _extend_envelope(c, cent, sv, acc, img_w, img_h, level, hx, hy, hd, hb):
             continue
         ux = (hx[j] - ox) / d0
         uy = (hy[j] - oy) / d0
+        # the mask's dilation puts its boundary up to a pixel beyond the last events: step back to
+        # where the decay is above the level (else a disc whose rim is cut on one side, by the
+        # neighbour's half-plane or the body's shadow, fits a circle shifted away from that side)
         last = d0
+        d = d0
+        while d >= d0 - retreat and d >= 0.5:
+            iu = int(np.floor(ox + d * ux + 0.5))
+            iv = int(np.floor((oy + d * uy) / sv + 0.5))
+            if 0 <= iu < img_w and 0 <= iv < img_h and acc[iv * img_w + iu] > level:
+                last = d
+                break
+            d -= 0.5
         dmax = d0 + 3.0 + RIM_WALK_FRAC * d0
-        d = d0 + 0.5
+        d = last + 0.5
         bad = False
         while True:
             if d > dmax:
@@ -442,6 +463,7 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, acc, 
     hy = np.empty(n_bins)
     hd = np.empty(n_bins)
     hb = np.empty(n_bins, np.bool_)
+    dtmp = np.empty(n_bins)
     for c in range(k):
         out_c[c, 0] = np.nan
         out_c[c, 1] = np.nan
@@ -475,7 +497,18 @@ def _rim_fit(pts, roi, x0, y0, cent, radius, tau_px, tau_frac, n_bins, sv, acc, 
                 hx[j] = bx[i]
                 hy[j] = by[i]
         if level > 0:
-            _extend_envelope(c, cent, sv, acc, img_w, img_h, level, hx, hy, hd, hb)
+            retreat = 0.0
+            if RIM_RETREAT_PX > 0:
+                nv = 0
+                for j in range(n_bins):
+                    if hd[j] >= 0 and not hb[j]:
+                        dtmp[nv] = hd[j]
+                        nv += 1
+                if nv > 0:
+                    rm = np.median(dtmp[:nv])
+                    retreat = RIM_RETREAT_PX * min(1.0, max(0.0, (RIM_RETREAT_R1_PX - rm)
+                                                            / (RIM_RETREAT_R1_PX - RIM_RETREAT_R0_PX)))
+            _extend_envelope(c, cent, sv, acc, img_w, img_h, level, hx, hy, hd, hb, retreat)
         ex = np.empty(n_bins)
         ey = np.empty(n_bins)
         ne = 0
