@@ -106,3 +106,61 @@ def test_decay_source_prefers_a_cheap_capture_and_scans_later():
     assert scans and u8.shape == (4, 8) and u8.reshape(-1)[1] == 255 and u8.reshape(-1)[9] == 128
     stale = SimpleNamespace(_decay=None, _snapshot=SimpleNamespace(state=State(), k=2))  # the pipeline moved on
     assert decay_source(stale) is None
+
+
+def test_mask_box_png_is_the_dense_masks_png_byte_for_byte():
+    from evperiscope.viz.imaging import MaskBox, mask_source
+
+    rng = np.random.default_rng(11)
+    for trial in range(300):
+        W, H = int(rng.integers(1, 700)), int(rng.integers(1, 500))
+        h, w = int(rng.integers(0, H + 1)), int(rng.integers(0, W + 1))
+        x0, y0 = int(rng.integers(0, W - w + 1)), int(rng.integers(0, H - h + 1))  # any bit offset
+        roi = np.where(rng.random((h, w)) < rng.random(), 255, 0).astype(np.uint8)
+        box = MaskBox(roi if trial % 5 else None, x0, y0, W, H)
+        assert box.png() == encode_mask(box.dense()) == encode_mask(box), (W, H, x0, y0, h, w)
+    # mask_source copies the box while the dense mask is not built, else gives the dense mask
+    seg = SimpleNamespace(roi=np.full((2, 3), 255, np.uint8), x0=5, y0=1, width=16, height=4)
+    res = SimpleNamespace(_mask=None, _segmentation=seg, mask="dense")
+    box = mask_source(res)
+    assert isinstance(box, MaskBox) and box.roi is not seg.roi
+    seg.roi[:] = 0  # the pipeline reusing its buffer does not change the taken box
+    assert int(box.dense().sum()) == 6 * 255 and box.dense()[1, 5] == 255
+    assert mask_source(SimpleNamespace(_mask=np.zeros((4, 16), np.uint8), _segmentation=seg, mask="dense")) == "dense"
+
+
+def test_released_captures_are_reused_and_unreleased_ones_stay_valid():
+    from evperiscope.perception.fastdecay import FastDecay
+
+    st = FastDecay(16, 8)
+    rng = np.random.default_rng(4)
+    st.acc[rng.choice(st.acc.size, 20, replace=False)] = rng.random(20).astype(np.float32) + 0.1
+    st.t_end_us, st.t_ref_us, st.tau_us = 1000, 0, 5000.0
+    kept = st.capture()  # a notebook user's capture: never released, stays a valid copy
+    a = st.capture()
+    buf = a._acc
+    u8_a = a.u8().copy()
+    a.release()
+    with pytest.raises(RuntimeError):
+        a.u8()
+    st.acc[:] = 0.0
+    st.acc[3] = 2.0
+    b = st.capture()
+    assert b._acc is buf  # the released buffer, refilled with the state now
+    assert b.u8().reshape(-1)[3] == 255 and int(b.u8().sum()) == 255
+    np.testing.assert_array_equal(kept.u8(), u8_a)  # the kept capture still shows the old state
+    assert np.array_equal(kept.idx, np.flatnonzero(kept_acc := kept.image().reshape(-1))) and kept_acc.size == 128
+    b.release()
+    b.release()  # twice: harmless, the buffer is pooled once
+    # b's buffer, and kept's: its pixels were scanned (idx), so its copy went back too
+    assert len(st._capture_pool) == 2 and any(x is buf for x in st._capture_pool)
+
+
+def test_yaw_arrow_projection_matches_the_camera_model():
+    from evperiscope.camera import default_camera
+    from evperiscope.viz.rerun_bridge import _project_rectified2
+
+    cam = default_camera()
+    pts = np.random.default_rng(2).normal(size=(50, 3)) * [0.5, 0.5, 0.3] + [0, 0, 1.5]
+    pts[:, 2] = np.abs(pts[:, 2]) + 0.01
+    np.testing.assert_array_equal(_project_rectified2(cam, pts), cam.project_rectified(pts))

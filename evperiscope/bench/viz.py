@@ -122,26 +122,52 @@ def _reader_rates(path: Path, repeats: int = 2) -> dict:
 
 
 def _image_costs(make_source, cam, n_max: int = 120) -> dict:
-    """ms per logged window of the image path's steps, over the recording's first windows."""
+    """ms per logged window of the image path's steps, over the recording's first windows (the run loop's
+    steps in its own thread's CPU time: the reader thread does not count)."""
     from ..config import Config
     from ..events import iter_windows
     from ..pipeline import Pipeline
-    from ..viz.imaging import DecayJpeg, decay_source, encode_mask
+    from ..viz.imaging import DecayJpeg, decay_source, encode_mask, mask_source
 
     pl = Pipeline(Config(), cam)
-    items, snap_s = [], []
+    items, snap_s, pooled_s, box_s, dense_s = [], [], [], [], []
+    tt = time.thread_time
     with make_source() as src:
         for win in iter_windows(src.chunks(), pl.config.perception.window_us):
             r = pl.step(win)
-            t0 = time.process_time()
-            d = decay_source(r)
-            snap_s.append(time.process_time() - t0)
+            t0 = tt()
+            d2 = decay_source(r)  # what the bridge does: the capture goes back to the pool once encoded
+            rel = getattr(d2, "release", None)
+            if rel is not None:
+                rel()
+            t1 = tt()
+            d = decay_source(r)  # a capture nobody hands back: a fresh copy each window
+            t2 = tt()
+            if rel is not None:
+                pooled_s.append(t1 - t0)
+            snap_s.append(t2 - t1)
+            t0 = tt()
+            box = mask_source(r)  # the mask's box before the dense mask exists (the bridge's way)
+            png_box = encode_mask(box) if box is not None else None
+            t1 = tt()
             m = getattr(r, "mask", None)
+            png_dense = encode_mask(m) if m is not None else None
+            t2 = tt()
+            if box is not None and m is not None and not isinstance(box, np.ndarray):
+                box_s.append(t1 - t0)
+                dense_s.append(t2 - t1)
+                if png_box != png_dense:
+                    raise RuntimeError("bench viz: the mask box's PNG differs from the dense mask's")
             items.append((d, None if m is None else np.array(m)))
             if len(items) >= n_max:
                 break
     n = max(len(items), 1)
-    out = {"windows": len(items), "snapshot_ms": 1e3 * float(np.median(snap_s)) if snap_s else float("nan")}
+
+    def med(v):
+        return 1e3 * float(np.median(v)) if v else float("nan")
+
+    out = {"windows": len(items), "snapshot_ms": med(snap_s), "pooled_capture_ms": med(pooled_s),
+           "mask_box_ms": med(box_s), "mask_dense_ms": med(dense_s)}
     for key, colormap in (("jpeg", True), ("grey_jpeg", False)):  # the u8 scaling is included in both
         jpeg = DecayJpeg(colormap=colormap)
         t0 = time.process_time()
@@ -282,7 +308,11 @@ def run(args):
                      "(when streaming to a viewer: series every 20 windows, images within 0.1 s)")
         ic = _image_costs(make_source, cam)
         t3 = rep.table(f"image path, CPU per logged window ({ic['windows']} windows)", ["step", "thread", "ms", "kB"])
-        t3.add("decay snapshot (pipeline's sparse pixels)", "run loop", ic["snapshot_ms"], "-")
+        t3.add("decay capture: a fresh copy of the accumulator (median)", "run loop", ic["snapshot_ms"], "-")
+        t3.add("decay capture: into a released buffer (the bridge; median)", "run loop", ic["pooled_capture_ms"], "-")
+        t3.add("mask: dense mask built + 1-bit PNG (median)", "run loop + worker", ic["mask_dense_ms"], "-")
+        t3.add("mask: foreground box copied + same PNG (the bridge; median)", "run loop + worker",
+               ic["mask_box_ms"], "-")
         t3.add("decay image: inferno colormap + JPEG q75 (decimated runs)", "image worker", ic["jpeg_ms"],
                ic["jpeg_kb"])
         t3.add("decay image: grey JPEG q75 (full rate)", "image worker", ic["grey_jpeg_ms"], ic["grey_jpeg_kb"])

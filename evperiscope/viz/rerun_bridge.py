@@ -686,16 +686,18 @@ class RerunObserver(Observer):
         else:
             pos = att = None
         if pos is not None:
-            self._col(f"{P.POSITION}/est").add(t_us, wi, s=list(pos))
-            self._col(f"{P.ATTITUDE}/est").add(t_us, wi, s=list(np.asarray(att) * _DEG))
+            self._col(f"{P.POSITION}/est").add(t_us, wi, s=np.asarray(pos, float).tolist())
+            self._col(f"{P.ATTITUDE}/est").add(t_us, wi, s=(np.asarray(att) * _DEG).tolist())
         if cov is not None:
             C = np.asarray(cov, dtype=float)
-            sig = np.sqrt(np.clip(np.diag(C), 0.0, None))
-            self._col(f"{P.SIGMA}/position").add(t_us, wi, s=list(sig[0:3]))
-            self._col(f"{P.SIGMA}/attitude").add(t_us, wi, s=list(sig[3:6] * _DEG))
+            sig = np.sqrt(np.clip(C.diagonal(), 0.0, None))
+            sig_deg = (sig * _DEG).tolist()
+            sig_l = sig.tolist()
+            self._col(f"{P.SIGMA}/position").add(t_us, wi, s=sig_l[0:3])
+            self._col(f"{P.SIGMA}/attitude").add(t_us, wi, s=sig_deg[3:6])
             if sig.size >= 12:
-                self._col(f"{P.SIGMA}/velocity").add(t_us, wi, s=list(sig[6:9]))
-                self._col(f"{P.SIGMA}/rate").add(t_us, wi, s=list(sig[9:12] * _DEG))
+                self._col(f"{P.SIGMA}/velocity").add(t_us, wi, s=sig_l[6:9])
+                self._col(f"{P.SIGMA}/rate").add(t_us, wi, s=sig_deg[9:12])
             if pos is not None:  # the ellipsoid's axes are computed for the whole batch when it is sent
                 self._col(P.COVARIANCE).add(t_us, wi, c=np.asarray(pos, float), cov=C[0:3, 0:3].copy())
                 self._had_cov = True
@@ -710,13 +712,13 @@ class RerunObserver(Observer):
             self._col(P.UAV_TRUTH).add(t_us, wi, tr=Tt[:3, 3], q=quat_xyzw_from_rot(Tt[:3, :3]))
             self._traj_truth.append(Tt[:3, 3].copy())
             att_t = euler_zyx_from_rot(Tt[:3, :3])
-            self._col(f"{P.POSITION}/truth").add(t_us, wi, s=list(Tt[:3, 3]))
-            self._col(f"{P.ATTITUDE}/truth").add(t_us, wi, s=list(att_t * _DEG))
+            self._col(f"{P.POSITION}/truth").add(t_us, wi, s=Tt[:3, 3].tolist())
+            self._col(f"{P.ATTITUDE}/truth").add(t_us, wi, s=(att_t * _DEG).tolist())
             if pos is not None:
                 e = np.asarray(pos, float) - Tt[:3, 3]
                 self._col(f"{P.ERROR}/position").add(t_us, wi, s=[*e, float(np.linalg.norm(e))])
                 ea = np.arctan2(np.sin(np.asarray(att, float) - att_t), np.cos(np.asarray(att, float) - att_t))
-                self._col(f"{P.ERROR}/attitude").add(t_us, wi, s=list(ea * _DEG))
+                self._col(f"{P.ERROR}/attitude").add(t_us, wi, s=(ea * _DEG).tolist())
 
         extra = frame.extra or {}
         if extra:
