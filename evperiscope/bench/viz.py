@@ -135,17 +135,18 @@ def _image_costs(make_source, cam, n_max: int = 120) -> dict:
     with make_source() as src:
         for win in iter_windows(src.chunks(), pl.config.perception.window_us):
             r = pl.step(win)
+            # odd windows: the bridge's way (the capture goes back to the pool once encoded); even ones: a
+            # capture nobody hands back (a fresh copy); each the first read of the state after the step
             t0 = tt()
-            d2 = decay_source(r)  # what the bridge does: the capture goes back to the pool once encoded
-            rel = getattr(d2, "release", None)
+            d = decay_source(r)
+            rel = getattr(d, "release", None) if len(items) % 2 else None
             if rel is not None:
                 rel()
+                d = None
             t1 = tt()
-            d = decay_source(r)  # a capture nobody hands back: a fresh copy each window
-            t2 = tt()
-            if rel is not None:
-                pooled_s.append(t1 - t0)
-            snap_s.append(t2 - t1)
+            (pooled_s if rel is not None else snap_s).append(t1 - t0)
+            if d is None:
+                d = decay_source(r)  # (not timed) a capture kept for the encoders below
             t0 = tt()
             box = mask_source(r)  # the mask's box before the dense mask exists (the bridge's way)
             png_box = encode_mask(box) if box is not None else None
@@ -308,8 +309,10 @@ def run(args):
                      "(when streaming to a viewer: series every 20 windows, images within 0.1 s)")
         ic = _image_costs(make_source, cam)
         t3 = rep.table(f"image path, CPU per logged window ({ic['windows']} windows)", ["step", "thread", "ms", "kB"])
-        t3.add("decay capture: a fresh copy of the accumulator (median)", "run loop", ic["snapshot_ms"], "-")
-        t3.add("decay capture: into a released buffer (the bridge; median)", "run loop", ic["pooled_capture_ms"], "-")
+        t3.add("decay capture: a fresh copy of the accumulator (even windows, median)", "run loop",
+               ic["snapshot_ms"], "-")
+        t3.add("decay capture: into a released buffer (the bridge; odd windows, median)", "run loop",
+               ic["pooled_capture_ms"], "-")
         t3.add("mask: dense mask built + 1-bit PNG (median)", "run loop + worker", ic["mask_dense_ms"], "-")
         t3.add("mask: foreground box copied + same PNG (the bridge; median)", "run loop + worker",
                ic["mask_box_ms"], "-")
