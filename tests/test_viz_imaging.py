@@ -164,3 +164,28 @@ def test_yaw_arrow_projection_matches_the_camera_model():
     pts = np.random.default_rng(2).normal(size=(50, 3)) * [0.5, 0.5, 0.3] + [0, 0, 1.5]
     pts[:, 2] = np.abs(pts[:, 2]) + 0.01
     np.testing.assert_array_equal(_project_rectified2(cam, pts), cam.project_rectified(pts))
+
+
+def test_scaled_capture_gives_the_same_image_and_jpeg_as_a_copied_one():
+    from evperiscope.perception.fastdecay import FastDecay
+    from evperiscope.viz.imaging import decay_source
+
+    st = FastDecay(40, 30)
+    rng = np.random.default_rng(8)
+    st.acc[rng.choice(st.acc.size, 200, replace=False)] = rng.random(200).astype(np.float32) * 3.0
+    st.t_end_us, st.t_ref_us, st.tau_us, st.k = 1000, 0, 5000.0, 7
+    full, scaled = st.capture(), st.capture(scaled=True)
+    np.testing.assert_array_equal(scaled.u8(), full.u8())
+    assert int(scaled.u8().max()) == 255
+    with pytest.raises(RuntimeError):
+        scaled.idx  # noqa: B018 - the float pixels are not kept
+    for colormap in (False, True):
+        assert DecayJpeg(colormap=colormap).encode(scaled) == DecayJpeg(colormap=colormap).encode(full)
+    before = scaled.u8().copy()
+    DecayJpeg(colormap=False).encode(scaled)
+    np.testing.assert_array_equal(scaled.u8(), before)  # the grey table is not applied in place
+    # decay_source(scaled=True) asks a live state for it; a state without the option gives its copy
+    res = SimpleNamespace(_decay=None, _snapshot=SimpleNamespace(state=st, k=7))
+    assert decay_source(res, scaled=True)._u8img is not None and decay_source(res)._u8img is None
+    st.acc[:] = 0.0
+    assert int(st.capture(scaled=True).u8().max()) == 0

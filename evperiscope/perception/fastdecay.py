@@ -592,13 +592,29 @@ class FastDecay:
         """The non-zero pixels of S now (a dense scan: for viewers, not for the hot path)."""
         return _snapshot_of(self.width, self.height, self.acc, self._scale())
 
-    def capture(self) -> "CapturedDecay":
+    def capture(self, scaled: bool = False) -> "CapturedDecay":
         """S now, as a copy of the accumulator (one memcpy): the pixel scan of :meth:`snapshot` is done
         later, when ``idx`` / ``val`` are first read (a viewer's worker thread, off the run loop).
+
+        ``scaled=True``: only what a viewer draws, the uint8 image of :meth:`CapturedDecay.u8`, made now
+        (a max and a scaling pass over the state, writing 0.3 MB instead of copying 1.2 MB: the copy
+        of the cold state was the run loop's largest logging cost); ``idx`` / ``val`` / ``image()``
+        are not available then.
 
         The copy goes into a buffer handed back by an earlier capture's :meth:`CapturedDecay.release`
         when there is one (a viewer that is done with its captures: no fresh 1.2 MB allocation and its
         page faults per window), else into a new array. A capture nobody releases is an ordinary copy."""
+        if scaled:
+            acc = self.acc.reshape(self.height, self.width)
+            m = float(acc.max()) if acc.size else 0.0
+            u8 = np.empty((self.height, self.width), np.uint8)
+            if m > 0 and np.isfinite(m):
+                cv2.convertScaleAbs(acc, dst=u8, alpha=255.0 / m)
+            else:
+                u8.fill(0)
+            cap = CapturedDecay(self.width, self.height, None, self._scale())
+            cap._u8img = u8
+            return cap
         pool = self.__dict__.get("_capture_pool")
         if pool is None:
             pool = self.__dict__.setdefault("_capture_pool", [])
@@ -632,11 +648,14 @@ class CapturedDecay:
         self._snap: DecaySnapshot | None = None
         self._pool = pool
         self._released = False
+        self._u8img: np.ndarray | None = None  # a scaled capture (FastDecay.capture(scaled=True))
 
     def _resolve(self) -> DecaySnapshot:
         if self._snap is None:
             if self._released:
                 raise RuntimeError("this CapturedDecay was released")
+            if self._u8img is not None:
+                raise RuntimeError("a scaled capture holds the uint8 image only (capture(scaled=True))")
             self._snap = _snapshot_of(self.width, self.height, self._acc, self._scale)
             self._give_back()  # the copy is no longer needed
         return self._snap
@@ -651,6 +670,7 @@ class CapturedDecay:
         ``idx`` / ``val`` / ``image()`` / ``u8()`` afterwards raises (unless they were read before)."""
         if not self._released:
             self._released = True
+            self._u8img = None
             self._give_back()
 
     @property
@@ -666,7 +686,11 @@ class CapturedDecay:
 
     def u8(self, out: np.ndarray | None = None) -> np.ndarray:
         """The (H, W) uint8 image scaled to 0 .. its maximum, straight from the copied accumulator (the
-        global time scale cancels in that normalisation, so no pixel scan): what a viewer draws."""
+        global time scale cancels in that normalisation, so no pixel scan): what a viewer draws.
+
+        A scaled capture returns its own image (made at capture; ``out`` is not used)."""
+        if self._u8img is not None:
+            return self._u8img
         if self._acc is None:  # already scanned: from the sparse pixels
             if self._released:
                 raise RuntimeError("this CapturedDecay was released")

@@ -42,8 +42,11 @@ def encode_decay(decay: np.ndarray, jpeg_quality: int = 75, scale: float | None 
     return buf.tobytes()
 
 
-def decay_source(result):
+def decay_source(result, scaled: bool = False):
     """What :func:`decay_u8_from` needs of a window result, taken *now* (before the pipeline's next step).
+
+    ``scaled=True`` (the Rerun bridge): a state that can give its uint8 image at once does so
+    (``capture(scaled=True)``: cheaper on this thread than copying the state; only ``u8()`` works then).
 
     The sparse non-zero pixels when the pipeline has them (a snapshot with
     ``idx``, ``val``, ``width``, ``height``, or a lazy one whose live state can
@@ -60,6 +63,11 @@ def decay_source(result):
                 # viewer's thread) when its ``idx`` / ``val`` are read; ``width`` / ``height`` as a snapshot
                 capture = getattr(state, "capture", None)
                 if callable(capture):
+                    if scaled:
+                        try:
+                            return capture(scaled=True)
+                        except TypeError:  # a state without the scaled form
+                            pass
                     return capture()
                 snap = state.snapshot()
             except Exception:  # noqa: BLE001 - any surprise: use the public dense image below
@@ -223,7 +231,9 @@ class DecayJpeg:
         else:
             u8 = decay_u8_from(src)
         if not self.colormap:
-            return cv2.LUT(u8, _GREY_LUT, dst=u8)
+            if u8 is not self._u8 and self._u8 is not None and self._u8.shape == u8.shape:
+                return cv2.LUT(u8, _GREY_LUT, dst=self._u8)  # a scaled capture's own image stays as it is
+            return cv2.LUT(u8, _GREY_LUT, dst=u8 if u8 is self._u8 else None)
         if self._bgr is None or self._bgr.shape[:2] != u8.shape:
             self._bgr = np.empty(u8.shape + (3,), np.uint8)
         return cv2.applyColorMap(u8, _LUT, dst=self._bgr)

@@ -750,7 +750,7 @@ class RerunObserver(Observer):
         if images:
             # the pipeline builds its images lazily and may recycle them after this call:
             # materialise them here, encode and log them on the worker
-            src, mask = decay_source(r), mask_source(r)
+            src, mask = decay_source(r, scaled=True), mask_source(r)
             if self._img_queue is not None:
                 self._img_queue.put((t_us, wi, r, src, mask))  # waits while the worker is 4 windows behind
             else:
