@@ -10,7 +10,8 @@ Measured in one run, on the same windows:
    with the recording's own duration (target: at least 2x faster than real time);
 4. series logging, one ``rr.log`` per row vs buffered ``rr.send_columns``,
    and what the Rerun SDK costs per call for an image and a 2D overlay;
-5. where the image cost goes: the decay snapshot on the run loop's thread,
+5. where the image cost goes: the decay capture on the run loop's thread (a copy of the
+   state vs the uint8 image at once), the mask (dense vs its box),
    the JPEG of the decay image, the 1-bit PNG of the mask (per logged window);
 6. the event reader alone (MCAP, the recording's events in Mev/s, with and
    without its background thread), its ``info()`` scan (every event counted:
@@ -130,23 +131,18 @@ def _image_costs(make_source, cam, n_max: int = 120) -> dict:
     from ..viz.imaging import DecayJpeg, decay_source, encode_mask, mask_source
 
     pl = Pipeline(Config(), cam)
-    items, snap_s, pooled_s, box_s, dense_s = [], [], [], [], []
+    items, snap_s, scaled_s, box_s, dense_s = [], [], [], [], []
     tt = time.thread_time
     with make_source() as src:
         for win in iter_windows(src.chunks(), pl.config.perception.window_us):
             r = pl.step(win)
-            # odd windows: the bridge's way (the capture goes back to the pool once encoded); even ones: a
-            # capture nobody hands back (a fresh copy); each the first read of the state after the step
+            # odd windows: the bridge's way (the uint8 image at once, capture(scaled=True)); even ones: a copy
+            # of the state (what other viewers take); each the first read of the state after the step
+            scaled = bool(len(items) % 2)
             t0 = tt()
-            d = decay_source(r)
-            rel = getattr(d, "release", None) if len(items) % 2 else None
-            if rel is not None:
-                rel()
-                d = None
+            d = decay_source(r, scaled=scaled)
             t1 = tt()
-            (pooled_s if rel is not None else snap_s).append(t1 - t0)
-            if d is None:
-                d = decay_source(r)  # (not timed) a capture kept for the encoders below
+            (scaled_s if scaled else snap_s).append(t1 - t0)
             t0 = tt()
             box = mask_source(r)  # the mask's box before the dense mask exists (the bridge's way)
             png_box = encode_mask(box) if box is not None else None
@@ -167,7 +163,7 @@ def _image_costs(make_source, cam, n_max: int = 120) -> dict:
     def med(v):
         return 1e3 * float(np.median(v)) if v else float("nan")
 
-    out = {"windows": len(items), "snapshot_ms": med(snap_s), "pooled_capture_ms": med(pooled_s),
+    out = {"windows": len(items), "snapshot_ms": med(snap_s), "scaled_capture_ms": med(scaled_s),
            "mask_box_ms": med(box_s), "mask_dense_ms": med(dense_s)}
     for key, colormap in (("jpeg", True), ("grey_jpeg", False)):  # the u8 scaling is included in both
         jpeg = DecayJpeg(colormap=colormap)
@@ -309,10 +305,10 @@ def run(args):
                      "(when streaming to a viewer: series every 20 windows, images within 0.1 s)")
         ic = _image_costs(make_source, cam)
         t3 = rep.table(f"image path, CPU per logged window ({ic['windows']} windows)", ["step", "thread", "ms", "kB"])
-        t3.add("decay capture: a fresh copy of the accumulator (even windows, median)", "run loop",
+        t3.add("decay capture: a copy of the state (even windows, median)", "run loop",
                ic["snapshot_ms"], "-")
-        t3.add("decay capture: into a released buffer (the bridge; odd windows, median)", "run loop",
-               ic["pooled_capture_ms"], "-")
+        t3.add("decay capture: its uint8 image at once (the bridge; odd windows, median)", "run loop",
+               ic["scaled_capture_ms"], "-")
         t3.add("mask: dense mask built + 1-bit PNG (median)", "run loop + worker", ic["mask_dense_ms"], "-")
         t3.add("mask: foreground box copied + same PNG (the bridge; median)", "run loop + worker",
                ic["mask_box_ms"], "-")
