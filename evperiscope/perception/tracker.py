@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
+from numba import njit
 
 
 _TRIU: dict[int, tuple[np.ndarray, np.ndarray]] = {}
@@ -35,6 +36,59 @@ def _consistent(hist, tol: float) -> bool:
     D = np.array(hist)
     m = D.mean(axis=0)
     return bool((np.abs(D - m) <= tol * np.maximum(m, 1e-9)).all())
+
+
+@njit(cache=True, nogil=True)
+def _valid_pairs(centroids, counts):
+    """(every count > 0 and every centroid finite, upper-triangle pairwise distances) in one pass.
+
+    The same arithmetic as :func:`pairwise_distances` (``sqrt(dx * dx + dy * dy)``, no fused ops), so
+    the distances are bit-identical; about 10x less overhead than the numpy calls on 4 points.
+    """
+    k = centroids.shape[0]
+    ok = True
+    for i in range(counts.shape[0]):
+        if not counts[i] > 0:
+            ok = False
+    for i in range(k):
+        if not (np.isfinite(centroids[i, 0]) and np.isfinite(centroids[i, 1])):
+            ok = False
+    d = np.empty(k * (k - 1) // 2)
+    q = 0
+    for i in range(k):
+        for j in range(i + 1, k):
+            dx = centroids[i, 0] - centroids[j, 0]
+            dy = centroids[i, 1] - centroids[j, 1]
+            d[q] = np.sqrt(dx * dx + dy * dy)
+            q += 1
+    return ok, d
+
+
+@njit(cache=True, nogil=True)
+def _drop_front(D, tol):
+    """Rows to drop from the front of the history ``D`` (n, p) until the rest is :func:`_consistent`
+    (at most n - 1). The column mean is the sequential row sum over the count, as numpy's
+    ``mean(axis=0)`` computes it for fewer than 8 rows (the caller checks), so the decisions are identical."""
+    n, p = D.shape
+    s = 0
+    while n - s > 1:
+        cnt = n - s
+        ok = True
+        for j in range(p):
+            acc = D[s, j]
+            for i in range(s + 1, n):
+                acc = acc + D[i, j]
+            m = acc / cnt
+            lim = tol * (m if m > 1e-9 else 1e-9)
+            for i in range(s, n):
+                if not abs(D[i, j] - m) <= lim:
+                    ok = False
+            if not ok:
+                break
+        if ok:
+            break
+        s += 1
+    return s
 
 
 class TrackerState:
@@ -65,15 +119,24 @@ def update_tracker(state: TrackerState, centroids: np.ndarray, counts: np.ndarra
     if state.history.maxlen != max(1, int(stable_windows)):
         state.history = deque(state.history, maxlen=max(1, int(stable_windows)))
     k = centroids.shape[0]
-    valid = (n_foreground >= min_mask_pixels and counts.shape[0] == k and bool((counts > 0).all())
-             and bool(np.isfinite(centroids).all()))
+    valid = n_foreground >= min_mask_pixels and counts.shape[0] == k
+    d = None
+    if valid:
+        ok, d = _valid_pairs(np.ascontiguousarray(centroids, dtype=np.float64), counts)
+        valid = bool(ok)
     if valid:
         state.misses = 0
         state.lost = False
         if k >= 2:
-            state.history.append(pairwise_distances(centroids))
-            while len(state.history) > 1 and not _consistent(state.history, stable_tolerance):
-                state.history.popleft()
+            hist = state.history
+            hist.append(d)
+            if len(hist) < 8:
+                # compiled: the same decisions as the numpy loop below (see _drop_front)
+                for _ in range(int(_drop_front(np.array(hist), float(stable_tolerance)))):
+                    hist.popleft()
+            else:
+                while len(hist) > 1 and not _consistent(hist, stable_tolerance):
+                    hist.popleft()
         else:
             state.history.append(np.zeros(0))
         state.centroids = centroids.copy()
