@@ -164,6 +164,8 @@ class Pipeline:
         self.compiled_ekf = compiled_ekf
         self.keep_images = keep_images
         self.K = self.camera.K_rect
+        self._fx = float(self.K[0, 0])  # per-window glue: Python floats, the same values
+        self._aspect = float(self.K[0, 0] / self.K[1, 1])
         self._table = undistort_lookup(self.camera) if self.camera.is_distorted else None
         self._lookup = fused_lookup(self._table) if self._table is not None else None
         self.decay_state = FastDecay(self.camera.width, self.camera.height)
@@ -281,7 +283,7 @@ class Pipeline:
         if tracking and ekf.x[2] > 0.05:
             # far away the discs are a few pixels wide: a 50 px radius lets background pixels in,
             # and their Voronoi cells open outward, pulling every centroid away from the others
-            r_disc = self.K[0, 0] * cfg.geometry.prop_radius_m / float(ekf.x[2])
+            r_disc = self._fx * cfg.geometry.prop_radius_m / float(ekf.x[2])
             radius = min(radius, RADIUS_DISCS * r_disc + 3.0)
         seeded = init is None and n_fg >= pc.min_mask_pixels
         if init is None:
@@ -564,9 +566,9 @@ class Pipeline:
         r_gate = radius
         z = float(self.ekf.x[2])
         if z > 0.05:
-            r_gate = max(radius, RADIUS_DISCS * self.K[0, 0] * self.config.geometry.prop_radius_m / z + 3.0)
+            r_gate = max(radius, RADIUS_DISCS * self._fx * self.config.geometry.prop_radius_m / z + 3.0)
         rc = rim_circles(seg.points, seg.roi, seg.x0, seg.y0, ordered, r_gate, pc.rim_tolerance_px,
-                         pc.rim_tolerance_frac, aspect=self.K[0, 0] / self.K[1, 1],
+                         pc.rim_tolerance_frac, aspect=self._aspect,
                          decay=decay_view(self.decay_state, seg.threshold))
         ok = np.isfinite(rc.centers[sel, 0])
         return rc.centers, sel[ok]

@@ -438,7 +438,7 @@ class PoseEKF:
                  r_px2: float = 5.0, p0_pose: float = 0.1, p0_vel: float = 1.0, compiled: bool = True,
                  numeric: bool = False) -> None:
         self.B = np.ascontiguousarray(rotor_body, dtype=np.float64)
-        self.K = np.asarray(K, dtype=np.float64)
+        self.K = K
         self.q_pose, self.q_vel, self.r_px2 = float(q_pose), float(q_vel), float(r_px2)
         self.p0_pose, self.p0_vel = float(p0_pose), float(p0_vel)
         self.compiled = compiled
@@ -453,6 +453,17 @@ class PoseEKF:
         self.t_update_us: int | None = None  # time of the last measurement update
 
     # ------------------------------------------------------------ state
+    @property
+    def K(self) -> np.ndarray:
+        """The rectified camera matrix (3, 3)."""
+        return self._K
+
+    @K.setter
+    def K(self, K: np.ndarray) -> None:
+        self._K = np.asarray(K, dtype=np.float64)
+        # Python floats for the compiled kernels (numba types them faster than numpy scalars; same values)
+        self._f = (float(self._K[0, 0]), float(self._K[1, 1]), float(self._K[0, 2]), float(self._K[1, 2]))
+
     @property
     def x(self) -> np.ndarray:
         return self.kf.x
@@ -496,13 +507,13 @@ class PoseEKF:
     def predicted(self, sel: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Predicted pixels (m, 2) and innovation covariances (m, 2, 2) of rotors ``sel``."""
         sel = self._all if sel is None else np.asarray(sel, dtype=np.intp)
-        return _predicted(self.kf.x, self.kf.P, self.B, sel, self.K[0, 0], self.K[1, 1], self.K[0, 2],
-                          self.K[1, 2], self.r_px2, self.disc_radius_m)
+        fx, fy, cx, cy = self._f
+        return _predicted(self.kf.x, self.kf.P, self.B, sel, fx, fy, cx, cy, self.r_px2, self.disc_radius_m)
 
     def projections(self) -> np.ndarray:
         """Rectified pixels (n, 2) of every rotor under the current state."""
-        return _hx_jac(self.kf.x, self.B, self._all, self.K[0, 0], self.K[1, 1], self.K[0, 2],
-                       self.K[1, 2])[0].reshape(-1, 2)
+        fx, fy, cx, cy = self._f
+        return _hx_jac(self.kf.x, self.B, self._all, fx, fy, cx, cy)[0].reshape(-1, 2)
 
     def update(self, z: np.ndarray, sel: np.ndarray, tilt_prior_rad: float = 0.0) -> None:
         """Update with the pixels ``z`` (m, 2) of rotors ``sel`` (m,).
@@ -514,8 +525,8 @@ class PoseEKF:
         zf = np.ascontiguousarray(z, dtype=np.float64).reshape(-1)
         if self.compiled and not self.numeric:
             pv = float(tilt_prior_rad) ** 2 if tilt_prior_rad > 0 else 0.0
-            _full_update(self.kf.x, self.kf.P, self.B, sel, zf, self.K[0, 0], self.K[1, 1], self.K[0, 2],
-                         self.K[1, 2], self.r_px2, pv, self.disc_radius_m)
+            fx, fy, cx, cy = self._f
+            _full_update(self.kf.x, self.kf.P, self.B, sel, zf, fx, fy, cx, cy, self.r_px2, pv, self.disc_radius_m)
             self.t_update_us = self.t_us
             return
         r = np.full(zf.shape[0], self.r_px2)

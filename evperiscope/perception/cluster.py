@@ -610,10 +610,14 @@ def rim_circles(points: np.ndarray, roi: np.ndarray, x0: int, y0: int, centroids
     the fit uses those points (more angular bins for large discs).
     """
     k = int(centroids.shape[0])
-    c = np.full((k, 2), np.nan)
-    r = np.full(k, np.nan)
+    # (np.empty + fill: a third of np.full's Python overhead; per-window glue)
+    c = np.empty((k, 2))
+    c.fill(np.nan)
+    r = np.empty(k)
+    r.fill(np.nan)
+    rms = np.empty(k)
+    rms.fill(np.nan)
     nr = np.zeros(k, dtype=np.int64)
-    rms = np.full(k, np.nan)
     if points.shape[0] == 0 or roi is None or roi.size == 0:
         return RimCircles(c, r, nr, rms)
     if decay is not None:
