@@ -276,7 +276,7 @@ class Pipeline:
         init = self.tracker.centroids
         if init is not None and init.shape[0] != k:
             init = None
-        if pred is not None and np.all(np.isfinite(pred)):
+        if pred is not None and np.isfinite(pred).all():
             init = pred  # tracking: warm start from the predicted propellers (cluster i ~ propeller i)
         n_fg = int(seg.points.shape[0])
         radius = pc.outlier_radius_px

@@ -210,7 +210,7 @@ def kmeans(points: np.ndarray, k: int, init: np.ndarray | None, outlier_radius_p
         cent = np.full((k, 2), np.nan) if init is None else np.array(init, dtype=np.float64)
         return Clusters(cent, np.zeros(k, dtype=np.int64), 0.0, 0, init is not None)
     pts = np.ascontiguousarray(points)
-    if init is not None and np.all(np.isfinite(init)):
+    if init is not None and np.isfinite(init).all():
         cent = np.array(init, dtype=np.float64).reshape(k, 2)
         lloyd = _lloyd4 if k == 4 else _lloyd
         counts, inertia, it = lloyd(pts, cent, float(outlier_radius_px), int(max_iter))
