@@ -55,45 +55,35 @@ RAW_SUM_EVENTS_PER_PIXEL = 1
 per raw pixel first); sparser windows the direct :func:`_scatter`. Both give S to float rounding."""
 
 
-@intrinsic
-def _prefetch(typingctx, arr, idx):
-    """``llvm.prefetch`` of ``arr[idx]`` (a hint: no effect on results; 1-d arrays)."""
-    sig = types.void(arr, idx)
+def _llvm_prefetch(rw: int, locality: int, doc: str):
+    """A numba intrinsic ``f(arr, idx)`` issuing ``llvm.prefetch`` of ``arr[idx]`` (1-d arrays) with the given
+    intent (0 read, 1 write) and temporal locality (0 none .. 3 high): a hint, no effect on results."""
 
-    def codegen(context, builder, signature, args):
-        from llvmlite import ir
+    def prefetch(typingctx, arr, idx):
+        sig = types.void(arr, idx)
 
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
-        i8p = ir.IntType(8).as_pointer()
-        i32 = ir.IntType(32)
-        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
-        # write intent, high temporal locality, data cache
-        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 1), ir.Constant(i32, 3), ir.Constant(i32, 1)])
-        return context.get_dummy_value()
-    return sig, codegen
+        def codegen(context, builder, signature, args):
+            from llvmlite import ir
+
+            aryty = signature.args[0]
+            ary = context.make_array(aryty)(context, builder, args[0])
+            ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
+            i8p = ir.IntType(8).as_pointer()
+            i32 = ir.IntType(32)
+            fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
+            builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, rw), ir.Constant(i32, locality),
+                              ir.Constant(i32, 1)])  # 1: data cache
+            return context.get_dummy_value()
+        return sig, codegen
+
+    prefetch.__doc__ = doc
+    return intrinsic(prefetch)
 
 
-@intrinsic
-def _prefetch_stream(typingctx, arr, idx):
-    """``llvm.prefetch`` (read, no temporal locality) of ``arr[idx]``: the window's events, read once."""
-    sig = types.void(arr, idx)
-
-    def codegen(context, builder, signature, args):
-        from llvmlite import ir
-
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
-        i8p = ir.IntType(8).as_pointer()
-        i32 = ir.IntType(32)
-        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
-        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
-        builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, 0), ir.Constant(i32, 0), ir.Constant(i32, 1)])
-        return context.get_dummy_value()
-    return sig, codegen
+_prefetch = _llvm_prefetch(1, 3, "prefetch ``arr[idx]`` for writing, high temporal locality (the state)")
+_prefetch_stream = _llvm_prefetch(0, 0, "prefetch ``arr[idx]`` for reading, no temporal locality (the window's "
+                                        "events, read once)")
 
 
 PREFETCH_EVENTS = 192
