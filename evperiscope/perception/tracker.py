@@ -30,14 +30,6 @@ def pairwise_distances(c: np.ndarray) -> np.ndarray:
     return np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])
 
 
-def _consistent(hist, tol: float) -> bool:
-    if len(hist) < 2:
-        return True
-    D = np.array(hist)
-    m = D.mean(axis=0)
-    return bool((np.abs(D - m) <= tol * np.maximum(m, 1e-9)).all())
-
-
 @njit(cache=True, nogil=True)
 def _valid_pairs(centroids, counts):
     """(every count > 0 and every centroid finite, upper-triangle pairwise distances) in one pass.
@@ -66,9 +58,10 @@ def _valid_pairs(centroids, counts):
 
 @njit(cache=True, nogil=True)
 def _drop_front(D, tol):
-    """Rows to drop from the front of the history ``D`` (n, p) until the rest is :func:`_consistent`
-    (at most n - 1). The column mean is the sequential row sum over the count, as numpy's
-    ``mean(axis=0)`` computes it for fewer than 8 rows (the caller checks), so the decisions are identical."""
+    """Rows to drop from the front of the history ``D`` (n, p) until the rest is consistent (at most n - 1):
+    every distance within ``tol`` (relative) of its column mean, the mean a sequential row sum over the count
+    (as numpy's ``mean(axis=0)`` for fewer than 8 rows: the default 5-window history decides exactly as the
+    numpy rule it replaced)."""
     n, p = D.shape
     s = 0
     while n - s > 1:
@@ -130,13 +123,8 @@ def update_tracker(state: TrackerState, centroids: np.ndarray, counts: np.ndarra
         if k >= 2:
             hist = state.history
             hist.append(d)
-            if len(hist) < 8:
-                # compiled: the same decisions as the numpy loop below (see _drop_front)
-                for _ in range(int(_drop_front(np.array(hist), float(stable_tolerance)))):
-                    hist.popleft()
-            else:
-                while len(hist) > 1 and not _consistent(hist, stable_tolerance):
-                    hist.popleft()
+            for _ in range(int(_drop_front(np.array(hist), float(stable_tolerance)))):
+                hist.popleft()
         else:
             state.history.append(np.zeros(0))
         state.centroids = centroids.copy()
