@@ -129,33 +129,6 @@ def test_mask_box_png_is_the_dense_masks_png_byte_for_byte():
     assert mask_source(SimpleNamespace(_mask=np.zeros((4, 16), np.uint8), _segmentation=seg, mask="dense")) == "dense"
 
 
-def test_released_captures_are_reused_and_unreleased_ones_stay_valid():
-    from evperiscope.perception.fastdecay import FastDecay
-
-    st = FastDecay(16, 8)
-    rng = np.random.default_rng(4)
-    st.acc[rng.choice(st.acc.size, 20, replace=False)] = rng.random(20).astype(np.float32) + 0.1
-    st.t_end_us, st.t_ref_us, st.tau_us = 1000, 0, 5000.0
-    kept = st.capture()  # a notebook user's capture: never released, stays a valid copy
-    a = st.capture()
-    buf = a._acc
-    u8_a = a.u8().copy()
-    a.release()
-    with pytest.raises(RuntimeError):
-        a.u8()
-    st.acc[:] = 0.0
-    st.acc[3] = 2.0
-    b = st.capture()
-    assert b._acc is buf  # the released buffer, refilled with the state now
-    assert b.u8().reshape(-1)[3] == 255 and int(b.u8().sum()) == 255
-    np.testing.assert_array_equal(kept.u8(), u8_a)  # the kept capture still shows the old state
-    assert np.array_equal(kept.idx, np.flatnonzero(kept_acc := kept.image().reshape(-1))) and kept_acc.size == 128
-    b.release()
-    b.release()  # twice: harmless, the buffer is pooled once
-    # b's buffer, and kept's: its pixels were scanned (idx), so its copy went back too
-    assert len(st._capture_pool) == 2 and any(x is buf for x in st._capture_pool)
-
-
 def test_yaw_arrow_projection_matches_the_camera_model():
     from evperiscope.camera import default_camera
     from evperiscope.viz.rerun_bridge import _project_rectified2

@@ -589,11 +589,7 @@ class FastDecay:
         ``scaled=True``: only what a viewer draws, the uint8 image of :meth:`CapturedDecay.u8`, made now
         (a max and a scaling pass over the state, writing 0.3 MB instead of copying 1.2 MB: the copy
         of the cold state was the run loop's largest logging cost); ``idx`` / ``val`` / ``image()``
-        are not available then.
-
-        The copy goes into a buffer handed back by an earlier capture's :meth:`CapturedDecay.release`
-        when there is one (a viewer that is done with its captures: no fresh 1.2 MB allocation and its
-        page faults per window), else into a new array. A capture nobody releases is an ordinary copy."""
+        are not available then."""
         if scaled:
             acc = self.acc.reshape(self.height, self.width)
             m = float(acc.max()) if acc.size else 0.0
@@ -605,18 +601,7 @@ class FastDecay:
             cap = CapturedDecay(self.width, self.height, None, self._scale())
             cap._u8img = u8
             return cap
-        pool = self.__dict__.get("_capture_pool")
-        if pool is None:
-            pool = self.__dict__.setdefault("_capture_pool", [])
-        try:
-            buf = pool.pop()
-        except IndexError:
-            buf = np.empty_like(self.acc)
-        np.copyto(buf, self.acc)
-        return CapturedDecay(self.width, self.height, buf, self._scale(), pool=pool)
-
-
-_CAPTURE_POOL_MAX = 8  # released capture buffers kept per state (a viewer's queue holds a few)
+        return CapturedDecay(self.width, self.height, self.acc.copy(), self._scale())
 
 
 def _snapshot_of(width: int, height: int, acc: np.ndarray, scale: float) -> DecaySnapshot:
@@ -627,41 +612,21 @@ def _snapshot_of(width: int, height: int, acc: np.ndarray, scale: float) -> Deca
 
 class CapturedDecay:
     """A copied decay state whose non-zero pixels (``idx``, ``val``, as :class:`DecaySnapshot`) are
-    found on first use; ``image()`` gives the dense (H, W) float32 image.
+    found on first use; ``image()`` gives the dense (H, W) float32 image."""
 
-    :meth:`release` hands the copy back to the state it came from (for the next
-    :meth:`FastDecay.capture`); a released capture must not be used again."""
-
-    def __init__(self, width: int, height: int, acc: np.ndarray, scale: float, pool: list | None = None) -> None:
+    def __init__(self, width: int, height: int, acc: np.ndarray | None, scale: float) -> None:
         self.width, self.height = int(width), int(height)
         self._acc, self._scale = acc, float(scale)
         self._snap: DecaySnapshot | None = None
-        self._pool = pool
-        self._released = False
         self._u8img: np.ndarray | None = None  # a scaled capture (FastDecay.capture(scaled=True))
 
     def _resolve(self) -> DecaySnapshot:
         if self._snap is None:
-            if self._released:
-                raise RuntimeError("this CapturedDecay was released")
             if self._u8img is not None:
                 raise RuntimeError("a scaled capture holds the uint8 image only (capture(scaled=True))")
             self._snap = _snapshot_of(self.width, self.height, self._acc, self._scale)
-            self._give_back()  # the copy is no longer needed
+            self._acc = None  # the copy is no longer needed
         return self._snap
-
-    def _give_back(self) -> None:
-        acc, self._acc = self._acc, None
-        if acc is not None and self._pool is not None and len(self._pool) < _CAPTURE_POOL_MAX:
-            self._pool.append(acc)
-
-    def release(self) -> None:
-        """The caller is done with this capture: its copy goes back to the state's buffer pool. Reading
-        ``idx`` / ``val`` / ``image()`` / ``u8()`` afterwards raises (unless they were read before)."""
-        if not self._released:
-            self._released = True
-            self._u8img = None
-            self._give_back()
 
     @property
     def idx(self) -> np.ndarray:
@@ -682,8 +647,6 @@ class CapturedDecay:
         if self._u8img is not None:
             return self._u8img
         if self._acc is None:  # already scanned: from the sparse pixels
-            if self._released:
-                raise RuntimeError("this CapturedDecay was released")
             snap = self._snap
             u8 = np.zeros(self.width * self.height, np.uint8) if out is None else out.reshape(-1)
             u8.fill(0)

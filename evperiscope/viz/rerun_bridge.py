@@ -799,9 +799,6 @@ class RerunObserver(Observer):
         """Encode one window's images and 2D overlays into the pending rows (sent by :meth:`_send_images`)."""
         cols = self._img_cols
         blob = self._jpeg.encode(src)
-        release = getattr(src, "release", None)  # a capture of this observer's own: its buffer goes back
-        if release is not None:
-            release()
         if blob is not None:
             cols[P.DECAY].add(t_us, wi, b=blob, m="image/jpeg")
         if mask is not None:
