@@ -263,6 +263,27 @@ def test_bench_pipeline_reports_target_ratio_and_meets_columns(inline):
     assert d["windows"] == 12 and set(d["baseline"]) == set(d["ours"])
     assert d["events_per_window"] == pytest.approx(5000, rel=0.05)
     assert ("--inline: each window generated just before" in rep.notes[0]) == inline
+    per_ev = next(t for t in rep.tables if t.title.startswith("decay stage per event"))
+    floor = dict(zip(per_ev.columns, per_ev.rows[0]))["read events ms"]
+    if inline:
+        assert floor == "-" and d["read_events_ms"] is None
+    else:  # the memory floor: positive, below our decay stage (which reads the same events and does more)
+        assert floor == pytest.approx(d["read_events_ms"], abs=1e-4)
+        assert 0 < d["read_events_ms"] < d["ours"]["decay"]["median_ms"]
+
+
+def test_read_floor_touches_every_event():
+    """The bench's memory-floor kernel reads x, y and t of every event (the sum proves nothing is skipped)."""
+    from evperiscope.bench.pipeline import _read_events, read_floor_ms
+
+    ev = np.zeros(1000, dtype=EVENT_DTYPE)
+    rng = np.random.default_rng(3)
+    ev["x"], ev["y"], ev["t"] = rng.integers(0, 640, 1000), rng.integers(0, 480, 1000), rng.integers(0, 10**12, 1000)
+    want = int(ev["x"].astype(np.int64).sum() + ev["y"].astype(np.int64).sum() + ev["t"].sum())
+    assert _read_events(ev) == want
+    win = Window(0, 0, 5000, ev)
+    ms = read_floor_ms([win, win])
+    assert len(ms) == 2 and all(m >= 0 for m in ms)
 
 
 def test_capture_is_the_snapshot_of_its_window_even_after_the_state_moves_on():

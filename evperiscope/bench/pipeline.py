@@ -12,6 +12,7 @@ import math
 import time
 
 import numpy as np
+from numba import njit
 
 from ..camera import CameraModel, default_camera
 from ..events import EVENT_DTYPE, Window
@@ -192,6 +193,28 @@ class BaselinePipeline:
 
 # ---------------------------------------------------------------- benchmark
 
+@njit(cache=True, nogil=True)
+def _read_events(ev):
+    """Touch every event's x, y and t once (the work any implementation of the decay must do)."""
+    s = 0
+    for i in range(ev.shape[0]):
+        s += np.int64(ev[i].x) + np.int64(ev[i].y) + ev[i].t
+    return s
+
+
+def read_floor_ms(windows) -> list[float]:
+    """Wall time (ms) of one compiled pass reading each window's events (x, y, t), window by window, from
+    wherever they sit: the memory floor of the decay stage, measured on the same stored windows."""
+    _read_events(np.zeros(1, dtype=EVENT_DTYPE))  # compiled (or loaded from the cache) before timing
+    out = []
+    clock = time.perf_counter
+    for w in windows:
+        t0 = clock()
+        _read_events(w.events)
+        out.append((clock() - t0) * 1e3)
+    return out
+
+
 STAGES = ("decay", "segment", "cluster", "order", "estimate", "total", "decay cpu", "cpu")
 """Stage wall-clock times, then CPU times (``time.thread_time``) of the decay stage and of the whole
 window, which a loaded shared machine inflates much less than wall time."""
@@ -259,6 +282,7 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
     pl.decay_state.window = timed  # instance attribute: only this pipeline's decay calls are timed
     ours: dict[str, list[float]] = {k: [] for k in STAGES}
     theirs: dict[str, list[float]] = {k: [] for k in STAGES}
+    floor: list[float] = []
     valid = 0
     n_ev = 0
     base = BaselinePipeline() if baseline else None
@@ -309,7 +333,9 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
             if base is not None:
                 for w in stored[b0:b0 + BLOCK]:
                     step_base(w)
-    return ours, theirs, valid, n_ev / max(n_timed, 1)
+        # the memory floor last, over the same windows in the same order (by then back in main memory)
+        floor = read_floor_ms(stored)
+    return ours, theirs, valid, n_ev / max(n_timed, 1), floor
 
 
 def run(args):
@@ -317,10 +343,11 @@ def run(args):
 
     # compile (or load the numba cache) and warm up before anything is timed
     _time_rate(1.0, 5, args.altitude, False, warm=10)
+    read_floor_ms([])
     rep = Report("evperiscope bench pipeline: per-window stages, synthetic propellers (seeded), one core")
     tab = rep.table("median / p95 per stage (ms)", ["Mev/s", "impl", *STAGES, "valid %"])
-    per_ev = rep.table("decay stage per event (CPU, median window)", ["Mev/s", "events/window", "decay cpu ms",
-                                                                      "ns/event", "rest of window cpu ms"])
+    per_ev = rep.table("decay stage per event (CPU, median window), and the memory floor", [
+        "Mev/s", "events/window", "decay cpu ms", "ns/event", "rest of window cpu ms", "read events ms"])
     ratio = rep.table("speed-up over the straightforward baseline (median per window, same run)",
                       ["Mev/s", "ours ms", "baseline ms", "ratio", "ours cpu ms", "baseline cpu ms", "cpu ratio",
                        "target ms", "meets (wall)", "meets (cpu)"])
@@ -328,8 +355,8 @@ def run(args):
     data = {}
     for rate in args.rates:
         n = max(20, args.windows // 3) if rate >= 50 else args.windows
-        ours, theirs, valid, ev_per_win = _time_rate(rate, n, args.altitude, not args.no_baseline,
-                                                        inline=args.inline)
+        ours, theirs, valid, ev_per_win, floor = _time_rate(rate, n, args.altitude, not args.no_baseline,
+                                                               inline=args.inline)
 
         def fmt(d):
             return [f"{np.median(d[k]):.3f} / {np.percentile(d[k], 95):.3f}" for k in STAGES]
@@ -337,9 +364,11 @@ def run(args):
         tab.add(f"{rate:g}", "ours", *fmt(ours), round(100.0 * valid / n, 1))
         dc = float(np.median(ours["decay cpu"]))
         per_ev.add(f"{rate:g}", int(round(ev_per_win)), round(dc, 4), round(dc * 1e6 / max(ev_per_win, 1), 1),
-                   round(float(np.median(np.subtract(ours["cpu"], ours["decay cpu"]))), 4))
+                   round(float(np.median(np.subtract(ours["cpu"], ours["decay cpu"]))), 4),
+                   round(float(np.median(floor)), 4) if floor else "-")
         entry = {"ours": {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
-                          for k, v in ours.items()}, "windows": n, "events_per_window": ev_per_win}
+                          for k, v in ours.items()}, "windows": n, "events_per_window": ev_per_win,
+                 "read_events_ms": float(np.median(floor)) if floor else None}
         mo = float(np.median(ours["total"]))
         co = float(np.median(ours["cpu"]))
         mb = cb = math.nan
@@ -377,6 +406,9 @@ def run(args):
                          "the timed windows are generated first, then ours and the baseline step through the "
                          "same windows in turns of %d consecutive windows (as windows handed over by a reader "
                          "thread; --inline generates each window just before it is timed)" % BLOCK)))
+    rep.notes.append("read events = one compiled pass touching each stored window's x, y, t (13-byte events), "
+                     "timed after ours and the baseline over the same windows: the memory floor of any decay "
+                     "stage on this machine (not measured with --inline)")
     rep.notes.append("ratio target >= 10x; timings are wall clock on a shared machine: a loaded machine "
                      "inflates every number (run it alone for the real figure)")
     return rep
