@@ -205,3 +205,25 @@ def test_ground_truth_prefers_the_sidecar_and_falls_back_to_the_topic(tmp_path):
     gt_sidecar(bag).write_text("not a trajectory\n")  # a broken sidecar: back to the topic
     ts, Ts = read_ground_truth(bag)
     np.testing.assert_allclose(Ts, T_topic, atol=1e-12)
+
+
+def test_run_on_a_smaller_sensor_says_the_default_model_was_scaled(capsys, tmp_path):
+    """A 346 x 260 DAVIS bag without --calib: the run goes on with the default model scaled to the sensor,
+    and the header says so (a field user then knows to give --calib); with a wrong --calib, one error line."""
+    from _util import real_path
+
+    from evperiscope.cli.main import main
+
+    bag = real_path("ros2_event_camera/test_events_2/test_events_2_0.mcap")
+    assert main(["run", str(bag), "--detect-only", "--rotors", "2", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    assert "scaled from 640x480 to the sensor's 346x260" in err and "give --calib" in err
+    assert "200 windows" in err
+    # the DVXplorer's own 640 x 480 calibration given for this bag: one clear error line, exit 1
+    from evperiscope.camera import default_camera, write_opencv_xml
+
+    calib = tmp_path / "dvx.xml"
+    write_opencv_xml(default_camera(), calib)
+    assert main(["run", str(bag), "--calib", str(calib), "--detect-only", "--no-progress"]) == 1
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "calibration is 640x480 but the recording's sensor is 346x260" in lines[0]

@@ -129,6 +129,8 @@ def main(args) -> int:
         if args.calib:
             raise CalibrationError(f"calibration is {cam.width}x{cam.height} but the recording's sensor is "
                                    f"{info.width}x{info.height}")
+        cam_from += f" (its model scaled from {cam.width}x{cam.height} to the sensor's {info.width}x{info.height}; " \
+                    "give --calib for this camera's own)"
         cam = cam.with_size(info.width, info.height)
     pipeline = Pipeline(cfg, cam, detect_only=args.detect_only)
     t0 = info.t_start_us
