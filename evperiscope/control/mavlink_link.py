@@ -30,6 +30,21 @@ What goes over the wire (common.xml definitions):
   at a time; each waits for its ``COMMAND_ACK`` (resent with an increasing
   ``confirmation`` every 0.5 s, at most 5 times).
 
+- **Attitude in**: PX4's ``ATTITUDE`` (msg 30: ``time_boot_ms``, roll, pitch,
+  yaw in rad, body FRD in NED) is kept as the latest
+  :class:`~evperiscope.estimation.attitude.AttitudeSample`
+  (:meth:`MavlinkLink.latest_attitude`, via ``AttitudeSample.from_mavlink``:
+  gravity in the FLU body frame), stamped in the *pipeline's clock* (the
+  event windows' microseconds). Time mapping ``t_us = time_boot_ms * 1000 +
+  offset_us``: an explicit ``attitude_offset_us`` when the caller knows it
+  (:meth:`MavlinkLink.set_attitude_offset_us`), else learned one-way: at each
+  arrival ``clock_us() - time_boot_ms * 1000`` (``clock_us``: the pipeline
+  clock now; default the host's Unix time in us) and the offset is the
+  minimum over the last ``attitude_sync_window`` messages (the least delayed
+  one; the estimate is late by the minimum transport delay). A PX4 reboot
+  (``time_boot_ms`` going back more than 1 s) restarts the estimate. Angles
+  that are not finite, and messages that do not parse, are ignored.
+
 By default the link listens on ``udpin:127.0.0.1:14540`` (the port PX4 SITL
 sends its offboard-API stream to), bound to loopback only; it answers the
 address the vehicle's heartbeats come from.
@@ -51,6 +66,7 @@ from pymavlink import mavutil  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from ..errors import EVPeriscopeError  # noqa: E402
+from ..estimation.attitude import AttitudeSample  # noqa: E402
 from ..messages import VehicleAction, VelocityCommand  # noqa: E402
 from .mission import VehicleState  # noqa: E402
 
@@ -75,6 +91,11 @@ TYPE_MASK_VELOCITY_YAWRATE = (
     | mavlink2.POSITION_TARGET_TYPEMASK_Z_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
     | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE
     | mavlink2.POSITION_TARGET_TYPEMASK_YAW_IGNORE)  # = 1479
+
+
+def _host_clock_us() -> int:
+    """Host Unix time in us (the default pipeline clock for the learned ATTITUDE offset)."""
+    return time.time_ns() // 1000
 
 
 class LinkError(EVPeriscopeError):
@@ -135,7 +156,12 @@ class MavlinkLink:
                  setpoint_rate_hz: float = 50.0, heartbeat_hz: float = 2.0, offboard_warmup_s: float = 1.0,
                  wait_heartbeat_s: float = 10.0, ack_timeout_s: float = 0.5, max_retries: int = 5,
                  source_system: int = 255, source_component: int = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER,
-                 on_log: Callable[[int, str, str], None] | None = None) -> None:
+                 on_log: Callable[[int, str, str], None] | None = None,
+                 clock_us: Callable[[], int] | None = None, attitude_offset_us: int | None = None,
+                 attitude_sync_window: int = 250) -> None:
+        """``clock_us``: the pipeline's clock now, in us (default: host Unix time), for the learned
+        ``ATTITUDE`` time offset; ``attitude_offset_us``: a known offset instead (pipeline us at PX4
+        boot); ``attitude_sync_window``: how many recent arrivals the learned offset is the minimum of."""
         if setpoint_rate_hz <= 2.0:
             raise LinkError(f"setpoint rate must exceed PX4's 2 Hz offboard minimum, got {setpoint_rate_hz}")
         self.url = url
@@ -165,6 +191,14 @@ class MavlinkLink:
         self._armed = False
         self._altitude_m: float | None = None
         self._landed_state = 0
+        self._clock_us = clock_us or _host_clock_us
+        self._att_offset_fixed = None if attitude_offset_us is None else int(attitude_offset_us)
+        self._att_sync: deque[int] = deque(maxlen=max(1, int(attitude_sync_window)))
+        self._att: AttitudeSample | None = None
+        self._att_boot_ms = -1
+        self._att_cond = threading.Condition(self._lock)
+        self.n_attitude = 0  # ATTITUDE messages accepted
+        self.n_attitude_rejected = 0  # malformed / non-finite ATTITUDE messages ignored
         self.acks: list[tuple[int, int]] = []  # (command, result)
         self.n_setpoints_sent = 0
         self.failed: list[str] = []
@@ -224,6 +258,35 @@ class MavlinkLink:
     def last_stamp_ms(self) -> int:
         with self._lock:
             return self._stamp_ms
+
+    # ------------------------------------------------------------ attitude in
+    def latest_attitude(self) -> AttitudeSample | None:
+        """The last ``ATTITUDE`` received, as gravity in the FLU body frame, stamped in pipeline us; or None."""
+        with self._lock:
+            return self._att
+
+    def attitude_boot_ms(self) -> int:
+        """PX4 ``time_boot_ms`` of :meth:`latest_attitude` (-1: none yet)."""
+        with self._lock:
+            return self._att_boot_ms
+
+    def attitude_offset_us(self) -> int | None:
+        """The current mapping ``t_pipeline_us - time_boot_ms * 1000`` (None: nothing learned yet)."""
+        with self._lock:
+            if self._att_offset_fixed is not None:
+                return self._att_offset_fixed
+            return min(self._att_sync) if self._att_sync else None
+
+    def set_attitude_offset_us(self, offset_us: int | None) -> None:
+        """Fix the ``ATTITUDE`` time offset (pipeline us at PX4 boot); None returns to the learned one."""
+        with self._lock:
+            self._att_offset_fixed = None if offset_us is None else int(offset_us)
+
+    def wait_attitude(self, min_boot_ms: int, timeout_s: float) -> bool:
+        """Block (at most ``timeout_s`` of wall time) until an ``ATTITUDE`` with ``time_boot_ms >= min_boot_ms``
+        has been received; True when it has."""
+        with self._att_cond:
+            return self._att_cond.wait_for(lambda: self._att_boot_ms >= min_boot_ms, timeout=max(0.0, timeout_s))
 
     # ------------------------------------------------------------ internals
     def _log(self, level: str, text: str) -> None:
@@ -295,6 +358,36 @@ class MavlinkLink:
             self._landed_state = msg.landed_state
         elif t == "LOCAL_POSITION_NED":
             self._altitude_m = -float(msg.z)
+        elif t == "ATTITUDE":
+            self._on_attitude(msg)
+
+    def _on_attitude(self, msg) -> None:
+        """Keep one ``ATTITUDE`` (lock held): learn the time offset, stamp it in pipeline us, convert FRD -> FLU."""
+        try:
+            boot_ms = int(msg.time_boot_ms)
+            roll, pitch = float(msg.roll), float(msg.pitch)
+        except (AttributeError, TypeError, ValueError, OverflowError):
+            self.n_attitude_rejected += 1
+            return
+        if not (math.isfinite(roll) and math.isfinite(pitch)) or boot_ms < 0:
+            self.n_attitude_rejected += 1
+            return
+        if self._att_boot_ms >= 0 and boot_ms < self._att_boot_ms - 1000:
+            self._att_sync.clear()  # PX4 rebooted: its clock restarted
+        try:
+            self._att_sync.append(int(self._clock_us()) - boot_ms * 1000)
+        except (TypeError, ValueError, OverflowError):
+            pass
+        offset = self._att_offset_fixed
+        if offset is None:
+            if not self._att_sync:
+                self.n_attitude_rejected += 1
+                return
+            offset = min(self._att_sync)
+        self._att = AttitudeSample.from_mavlink(boot_ms * 1000 + offset, roll, pitch)
+        self._att_boot_ms = boot_ms
+        self.n_attitude += 1
+        self._att_cond.notify_all()
 
     def _loop(self) -> None:
         fd = self.conn.port.fileno() if hasattr(self.conn, "port") else None

@@ -14,6 +14,17 @@ can be flown over the same link a real UAV uses:
 - accepts ``SET_POSITION_TARGET_LOCAL_NED`` in ``MAV_FRAME_BODY_NED`` /
   ``BODY_OFFSET_NED`` with velocity + yaw rate, converts FRD -> FLU and, in
   offboard mode, hands it to the simulator as a ``VelocityCommand``;
+- sends ``ATTITUDE`` (roll, pitch, yaw of body FRD in NED, body rates) at
+  ``attitude_hz`` (default 50 Hz, a PX4-like stream rate) once
+  :meth:`update_state` is given the simulated UAV's orientation
+  (``R_world_body``, ENU/FLU). The angles are not the truth: like PX4's EKF2
+  output they carry a constant per-vehicle bias (``attitude_bias_deg``, roll
+  and pitch; default drawn once from N(0, 0.1 deg) with ``seed``) plus white
+  noise (``attitude_noise_deg``, 0.25 deg std per sample and per angle, yaw
+  too), from a seeded RNG. Given ``t_us`` (the simulated time, pipeline us),
+  the vehicle's ``time_boot_ms`` follows the *simulated* clock (boot =
+  ``boot_t_us``, default the first ``t_us`` seen), so a closed loop running
+  faster than real time still sees the simulated sample ages;
 - offboard-loss failsafe: in offboard mode, no setpoint for ``offboard_timeout_s``
   (0.5 s of wall-clock time, PX4's ``COM_OF_LOSS_T``) -> hold (zero velocity).
 
@@ -31,10 +42,27 @@ import select
 import time
 from collections import deque
 
+import numpy as np
+
 from .mavlink_link import MODE_CODES, command_from_setpoint, mavlink2, mavutil, px4_custom_mode
+from ..geometry import euler_zyx_from_rot
 from ..messages import VehicleAction, VelocityCommand
 
 DEFAULT_VEHICLE_URL = "udpout:127.0.0.1:14540"
+
+_R_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+"""World ENU -> NED (x north = ENU y, y east = ENU x, z down)."""
+_R_FLU_FRD = np.diag([1.0, -1.0, -1.0])
+"""Body FRD -> FLU (its own inverse)."""
+
+
+def frd_ned_attitude(R_world_body) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) in rad of PX4's ZYX Euler angles (body FRD in NED) for ``R_world_body``
+    (body FLU in world ENU). Roll is the same, pitch changes sign (nose up: FLU pitch < 0, FRD > 0),
+    yaw = pi/2 - the ENU yaw."""
+    R = _R_NED_ENU @ np.asarray(R_world_body, dtype=float)[:3, :3] @ _R_FLU_FRD
+    roll, pitch, yaw = euler_zyx_from_rot(R)
+    return float(roll), float(pitch), float(yaw)
 
 
 class SimVehicle:
@@ -42,7 +70,11 @@ class SimVehicle:
 
     def __init__(self, url: str = DEFAULT_VEHICLE_URL, *, system_id: int = 1, component_id: int = 1,
                  takeoff_altitude_m: float = 2.5, offboard_timeout_s: float = 0.5,
-                 heartbeat_hz: float = 2.0, telemetry_hz: float = 50.0) -> None:
+                 heartbeat_hz: float = 2.0, telemetry_hz: float = 50.0, attitude_hz: float = 50.0,
+                 attitude_noise_deg: float = 0.25, attitude_bias_deg: tuple[float, float] | None = None,
+                 seed: int = 0, boot_t_us: int | None = None) -> None:
+        """``attitude_*``: the ``ATTITUDE`` stream and its error model (module docstring; deg, per
+        angle); ``seed``: its RNG; ``boot_t_us``: simulated time (us) of ``time_boot_ms = 0``."""
         self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
                                                dialect="common")
         self.takeoff_altitude_m = float(takeoff_altitude_m)
@@ -67,6 +99,19 @@ class SimVehicle:
         self._last_tel = -math.inf
         self._t0 = time.monotonic()
         self._boot_ms = 0
+        self.attitude_period_s = 1.0 / attitude_hz
+        self.attitude_noise_rad = math.radians(float(attitude_noise_deg))
+        self._rng = np.random.default_rng(seed)
+        bias = self._rng.normal(0.0, 0.1, 2) if attitude_bias_deg is None else attitude_bias_deg
+        self.attitude_bias_rad = (math.radians(float(bias[0])), math.radians(float(bias[1])))
+        self.boot_t_us = None if boot_t_us is None else int(boot_t_us)
+        self.sim_t_us: int | None = None  # the simulated clock, once update_state() gets t_us
+        self._R_world_body: np.ndarray | None = None
+        self._omega_body: np.ndarray | None = None
+        self._last_att = -math.inf  # s, wall clock
+        self._last_att_us = -(1 << 62)  # us, simulated clock
+        self.attitude_boot_ms = -1  # time_boot_ms of the last ATTITUDE sent
+        self.n_attitude_sent = 0
         self.closed = False
         self._send_heartbeat(time.monotonic())
 
@@ -95,9 +140,23 @@ class SimVehicle:
         return VelocityCommand(int(t_us), 0.0, 0.0, 0.0, 0.0, action, True)
 
     def update_state(self, altitude_m: float, landed: bool, p_world=None, v_world=None,
-                     sim_mode: str | None = None) -> None:
+                     sim_mode: str | None = None, *, R_world_body=None, omega_body=None,
+                     t_us: int | None = None) -> None:
         """Report the simulated vehicle's state (height above home, on the ground or not, and the
-        simulated flight controller's own mode, which ends a takeoff or a landing when given)."""
+        simulated flight controller's own mode, which ends a takeoff or a landing when given).
+
+        ``R_world_body``: the UAV's orientation (3x3 or 4x4, body FLU in world ENU) for the ``ATTITUDE``
+        stream; ``omega_body``: its body rates (rad/s, FLU); ``t_us``: the simulated time of this state
+        (us, the pipeline's clock), which then drives ``time_boot_ms`` and the attitude rate.
+        """
+        if t_us is not None:
+            self.sim_t_us = int(t_us)
+            if self.boot_t_us is None:
+                self.boot_t_us = int(t_us)
+        if R_world_body is not None:
+            self._R_world_body = np.array(R_world_body, dtype=float)[:3, :3]
+        if omega_body is not None:
+            self._omega_body = np.asarray(omega_body, dtype=float).reshape(3)
         self.altitude_m = float(altitude_m)
         if sim_mode is not None:
             if self.mode == "takeoff" and sim_mode == "hold":
@@ -156,9 +215,40 @@ class SimVehicle:
             self._send_heartbeat(now)
         if now - self._last_tel >= self.telemetry_period_s:
             self._send_telemetry(now)
+        if self._R_world_body is not None and self._attitude_due(now):
+            self._send_attitude(now)
+
+    def _attitude_due(self, now: float) -> bool:
+        """Is an ``ATTITUDE`` due (``attitude_hz`` of the simulated clock when known, else of the wall clock)?
+        Marks it sent when it is."""
+        if self.sim_t_us is not None:  # integer us: the simulated epoch (1.7e15 us) defeats float seconds
+            if self.sim_t_us - self._last_att_us < int(round(self.attitude_period_s * 1e6)):
+                return False
+            self._last_att_us = self.sim_t_us
+            return True
+        if now - self._last_att < self.attitude_period_s:
+            return False
+        self._last_att = now
+        return True
 
     def _boot_ms_now(self, now: float) -> int:
+        """``time_boot_ms``: of the simulated clock once known (update_state's t_us), else of the wall clock."""
+        if self.sim_t_us is not None and self.boot_t_us is not None:
+            return ((self.sim_t_us - self.boot_t_us) // 1000) & 0xFFFFFFFF
         return int((now - self._t0) * 1000) & 0xFFFFFFFF
+
+    def _send_attitude(self, now: float) -> None:
+        """One ``ATTITUDE``: the true FRD/NED angles plus the bias (roll, pitch) and white noise (all three)."""
+        roll, pitch, yaw = frd_ned_attitude(self._R_world_body)
+        n = self._rng.normal(0.0, self.attitude_noise_rad, 3)
+        roll += self.attitude_bias_rad[0] + n[0]
+        pitch += self.attitude_bias_rad[1] + n[1]
+        yaw = math.remainder(yaw + n[2], math.tau)
+        w = np.zeros(3) if self._omega_body is None else self._omega_body
+        boot_ms = self._boot_ms_now(now)
+        self.conn.mav.attitude_send(boot_ms, roll, pitch, yaw, float(w[0]), float(-w[1]), float(-w[2]))
+        self.attitude_boot_ms = boot_ms
+        self.n_attitude_sent += 1
 
     def _send_heartbeat(self, now: float) -> None:
         base = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
@@ -265,10 +355,11 @@ def free_udp_port(host: str = "127.0.0.1") -> int:
 
 
 def connect_loopback(port: int | None = None, *, takeoff_altitude_m: float = 1.5, timeout_s: float = 10.0,
-                     on_log=None, **link_kwargs):
+                     on_log=None, vehicle_kwargs: dict | None = None, **link_kwargs):
     """A :class:`SimVehicle` and a :class:`~evperiscope.control.mavlink_link.MavlinkLink` talking over
     127.0.0.1 (the link listens, the vehicle sends to it, like PX4 SITL). Returns ``(link, vehicle)``;
-    close both when done."""
+    close both when done. ``vehicle_kwargs`` go to :class:`SimVehicle` (e.g. ``seed``), the rest to
+    the link (e.g. ``clock_us``)."""
     import threading
 
     from .mavlink_link import LinkError, MavlinkLink
@@ -286,7 +377,7 @@ def connect_loopback(port: int | None = None, *, takeoff_altitude_m: float = 1.5
     th = threading.Thread(target=_open, name="mavlink-connect", daemon=True)
     th.start()
     time.sleep(0.05)
-    vehicle = SimVehicle(f"udpout:127.0.0.1:{port}", heartbeat_hz=10.0)
+    vehicle = SimVehicle(f"udpout:127.0.0.1:{port}", **{"heartbeat_hz": 10.0, **(vehicle_kwargs or {})})
     t_end = time.monotonic() + timeout_s + 1.0
     while th.is_alive() and time.monotonic() < t_end:
         vehicle.poll(0.02)
