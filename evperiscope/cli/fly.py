@@ -26,6 +26,12 @@ def register(sub) -> None:
                    help="send the commands over MAVLink on loopback UDP to the simulated PX4-like vehicle")
     p.add_argument("--mavlink-port", type=int, default=None, metavar="PORT",
                    help="loopback UDP port of the MAVLink link (default: a free port)")
+    p.add_argument("--attitude", action="store_true",
+                   help="feed the pipeline the UAV's own roll/pitch every window (fixes the wind tilt far away, "
+                        "where the image cannot see it): with --mavlink, PX4's ATTITUDE stream as received "
+                        "by the link (the simulated vehicle sends it at 50 Hz with EKF2-like bias + noise; "
+                        "its boot time is mapped onto the event clock); without --mavlink, the simulated "
+                        "UAV's VIO (latency, rate, noise). Off by default")
     p.add_argument("--log-mcap", default=None, metavar="FILE",
                    help="write every command as TwistStamped on /cmd/velocity into FILE.mcap")
     p.add_argument("--config", default=None, metavar="FILE", help="TOML config or original ROS 2 YAML")
@@ -72,7 +78,7 @@ def _run(args: argparse.Namespace) -> int:
     summary = fly(args.scenario, seed=args.seed, duration_s=args.duration, realtime=args.realtime,
                   observers=observers, mavlink=args.mavlink, mcap_log=args.log_mcap, config=cfg,
                   land_after_s=args.land_after, control=control, mavlink_port=args.mavlink_port,
-                  start_on_pad=args.from_pad)
+                  start_on_pad=args.from_pad, attitude=args.attitude)
     if args.json:
         print(json.dumps(summary, indent=2, default=_jsonable))
     else:
@@ -100,6 +106,13 @@ def format_summary(s: dict) -> str:
     if ld["touchdown"]:
         lines.append(f"touchdown error: {ld['touchdown_error_m'] * 100:.1f} cm from the pad centre"
                      + (f", {ld['time_to_land_s']:.1f} s after the landing request" if "time_to_land_s" in ld else ""))
+    if "attitude_samples" in s:
+        src = "MAVLink ATTITUDE" if s.get("attitude") == "mavlink" else "simulated VIO"
+        extra = ""
+        if "mavlink_attitude_received" in s:
+            extra = (f"; {s['mavlink_attitude_received']} received, "
+                     f"{s['mavlink_attitude_rejected']} ignored as malformed")
+        lines.append(f"attitude input ({src}): fused in {s['attitude_samples']} windows{extra}")
     lines.append(f"commands: {s['n_nan_commands']} NaN, {s['n_out_of_limit_commands']} out of limits; "
                  f"{s['track_losses']} track losses, hover within {s['hover_latency_windows_max']} window(s)")
     return "\n".join(lines)

@@ -13,6 +13,15 @@ PX4 would get). Every window becomes an :class:`~evperiscope.observe.Frame`
 Simulated time advances 5 ms per window, as fast as the machine allows;
 ``realtime=True`` paces it to the wall clock.
 
+``attitude=True`` feeds the pipeline the UAV's own roll/pitch
+(``Pipeline.step(window, attitude=...)``): over MAVLink, PX4's ``ATTITUDE``
+as received by the link (:meth:`~evperiscope.control.mavlink_link.MavlinkLink.latest_attitude`;
+the sim vehicle sends it at 50 Hz of simulated time with an EKF2-like error,
+stamped on the simulated clock, and the link learns the offset from its
+arrivals against the simulated time); without MAVLink, the simulator's VIO
+(latency, rate and noise, never the truth), as ``evperiscope eval pose
+--attitude`` does. Off by default (the default run is unchanged).
+
 The returned summary holds the metrics ``evperiscope eval control`` reports:
 tracking RMSE (truth ``T_cam_body`` against the target, while tracking,
 after ``settle_s``), commands that were NaN or outside the limits, hover
@@ -116,7 +125,7 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
         score_s: float | None = None, start_on_pad: bool = False, control=None, progress: bool = False,
         sim_kwargs: dict[str, Any] | None = None, mavlink_port: int | None = None,
         ugv_driver=None, ugv_feedforward: bool = True, render_after_land: bool = True,
-        render_takeoff: bool = True) -> dict[str, Any]:
+        render_takeoff: bool = True, attitude: bool = False) -> dict[str, Any]:
     """Fly ``scenario`` closed loop for ``duration_s`` of simulated time; return the summary dict.
 
     ``land_after_s``: request the landing after that long in tracking (None: track only).
@@ -139,6 +148,9 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
     acquiring, with a freshly started event sensor (the pipeline acquires from cold at the takeoff
     altitude). Both are what ``evperiscope eval control``'s landing runs use; a simulator without
     ``set_render_events`` renders every window.
+    ``attitude``: give the pipeline the UAV's own attitude every window (module docstring: from the
+    MAVLink ``ATTITUDE`` stream with ``mavlink=True``, else from the simulated VIO); the summary then
+    counts the fused samples (``attitude_samples``).
     """
     from ..pipeline import Pipeline
     from ..sim.simulator import Simulator
@@ -152,11 +164,13 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
     mission = Mission(cfg.control, land_after_s=land_after_s, on_log=obs.on_log)
     log = McapCommandLog(mcap_log) if mcap_log else None
     link = vehicle = None
+    sim_clock = [int(sim.t_us)]  # the simulated time the vehicle last reported (us): the link's clock
     if mavlink:
         from .sim_vehicle import connect_loopback
 
+        att_kw = dict(clock_us=lambda: sim_clock[0], vehicle_kwargs={"seed": int(seed) + 17}) if attitude else {}
         link, vehicle = connect_loopback(mavlink_port, takeoff_altitude_m=cfg.control.takeoff_altitude_m,
-                                         on_log=obs.on_log)
+                                         on_log=obs.on_log, **att_kw)
         obs.on_log(int(sim.t_us), "info", f"mavlink: connected over {link.url}")
     simlink = SimLink(sim)
     can_skip = callable(getattr(sim, "set_render_events", None))
@@ -181,6 +195,9 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
         z_ground = float(out.T_world_uav[2, 3])
     else:
         z_ground = float(gear) if gear is not None else float(out.T_world_uav[2, 3])
+    att_src = _AttitudeSource(link, vehicle) if attitude else None
+    if att_src is not None:
+        att_src.report(out, quad, z_ground, sim_clock)
     index = 0
     cmd = None
     bar = None
@@ -203,7 +220,11 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
                 if not control.wait_turn():
                     continue
             window = Window(index, int(out.t0_us), int(out.t1_us), out.events)
-            result = pipe.step(window)
+            if att_src is None:
+                result = pipe.step(window)
+            else:
+                result = pipe.step(window, attitude=att_src.sample(out))
+                att_src.used += int(bool(getattr(result, "attitude_used", False)))
             t_us = int(out.t1_us)
             # vehicle state: from the MAVLink telemetry, or straight from the simulator
             landed = bool(getattr(quad, "landed", False)) if quad is not None else (
@@ -263,7 +284,12 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
                 p = out.T_world_uav[:3, 3]
                 landed_now = bool(getattr(quad, "landed", False)) if quad is not None else False
                 v = getattr(quad, "v_world", None) if quad is not None else None
-                vehicle.update_state(float(p[2]) - z_ground, landed_now, p, v, str(getattr(out, "mode", "")))
+                if att_src is None:
+                    vehicle.update_state(float(p[2]) - z_ground, landed_now, p, v, str(getattr(out, "mode", "")))
+                else:
+                    sim_clock[0] = int(out.t1_us)  # before the ATTITUDE goes out: arrival >= its stamp
+                    vehicle.update_state(float(p[2]) - z_ground, landed_now, p, v, str(getattr(out, "mode", "")),
+                                         **att_src.state_kwargs(out, quad))
             else:
                 out = simlink.send(cmd)
             if realtime:
@@ -282,7 +308,68 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
         obs.close()
     wall_s = time.perf_counter() - wall0
     sim_s = index * window_us * 1e-6
-    return _summary(st, mission, index, sim_s, wall_s, scenario, seed, mavlink, link)
+    out_summary = _summary(st, mission, index, sim_s, wall_s, scenario, seed, mavlink, link)
+    if att_src is not None:
+        out_summary.update(att_src.summary())
+    return out_summary
+
+
+class _AttitudeSource:
+    """The attitude input of the closed loop: the MAVLink link's latest ``ATTITUDE`` or the simulated VIO."""
+
+    def __init__(self, link, vehicle, wait_s: float = 0.05) -> None:
+        self.link = link
+        self.vehicle = vehicle
+        self.wait_s = wait_s
+        self.used = 0  # windows that fused a sample
+        self._vio_sample = None
+        self.n_waits_timed_out = 0
+
+    def sample(self, out):
+        """The sample for the window ending at ``out.t1_us`` (None: none yet). Over MAVLink, first wait (at most
+        ``wait_s`` of wall time) for the ``ATTITUDE`` the vehicle sent last, so the run does not depend on
+        the receiver thread's timing."""
+        if self.link is not None:
+            sent = self.vehicle.attitude_boot_ms
+            if sent >= 0 and not self.link.wait_attitude(sent, self.wait_s):
+                self.n_waits_timed_out += 1
+            return self.link.latest_attitude()
+        from ..estimation.attitude import AttitudeSample
+
+        vio = getattr(out, "vio", None)
+        if vio is not None:
+            self._vio_sample = AttitudeSample.from_rotation(vio["t_us"], vio["T_odom_body"][:3, :3])
+        return self._vio_sample
+
+    @staticmethod
+    def state_kwargs(out, quad) -> dict[str, Any]:
+        """``SimVehicle.update_state``'s attitude arguments for the state at ``out.t1_us`` (FLU/ENU)."""
+        w = getattr(out, "omega_body_uav", None)
+        if w is None and quad is not None:
+            w = getattr(quad, "omega_body", None)
+        return {"R_world_body": out.T_world_uav[:3, :3], "omega_body": w, "t_us": int(out.t1_us)}
+
+    def report(self, out, quad, z_ground: float, sim_clock: list) -> None:
+        """Before the first window (MAVLink): the vehicle learns the initial state and starts its ATTITUDE
+        stream; ``sim_clock[0]`` (the link's clock) becomes the simulated time first."""
+        vehicle = self.vehicle
+        if vehicle is None:
+            return
+        sim_clock[0] = int(out.t1_us)
+        p = out.T_world_uav[:3, 3]
+        landed = bool(getattr(quad, "landed", False)) if quad is not None else False
+        v = getattr(quad, "v_world", None) if quad is not None else None
+        vehicle.update_state(float(p[2]) - z_ground, landed, p, v, str(getattr(out, "mode", "")),
+                             **self.state_kwargs(out, quad))
+
+    def summary(self) -> dict[str, Any]:
+        s: dict[str, Any] = {"attitude": "mavlink" if self.link is not None else "vio",
+                             "attitude_samples": int(self.used)}
+        if self.link is not None:
+            s["mavlink_attitude_received"] = int(self.link.n_attitude)
+            s["mavlink_attitude_rejected"] = int(self.link.n_attitude_rejected)
+            s["mavlink_attitude_wait_timeouts"] = int(self.n_waits_timed_out)
+        return s
 
 
 def _account(st: _Stats, mission: Mission, prev_state: str, result, cmd: VelocityCommand, out, t_us: int,
