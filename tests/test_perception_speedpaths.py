@@ -263,13 +263,18 @@ def test_bench_pipeline_reports_target_ratio_and_meets_columns(inline):
     assert d["windows"] == 12 and set(d["baseline"]) == set(d["ours"])
     assert d["events_per_window"] == pytest.approx(5000, rel=0.05)
     assert ("--inline: each window generated just before" in rep.notes[0]) == inline
-    per_ev = next(t for t in rep.tables if t.title.startswith("decay stage per event"))
-    floor = dict(zip(per_ev.columns, per_ev.rows[0]))["read events ms"]
+    sec = next(t for t in rep.tables if t.title.startswith("inside the decay kernel"))
+    srow = dict(zip(sec.columns, sec.rows[0]))
     if inline:
-        assert floor == "-" and d["read_events_ms"] is None
+        assert srow["read events"] == "-" and d["read_events_ms"] is None
     else:  # the memory floor: positive, below our decay stage (which reads the same events and does more)
-        assert floor == pytest.approx(d["read_events_ms"], abs=1e-4)
+        assert srow["read events"] == pytest.approx(d["read_events_ms"], abs=1e-4)
         assert 0 < d["read_events_ms"] < d["ours"]["decay"]["median_ms"]
+    # the kernel's own sections: each positive, none longer than the kernel, the kernel within the stage
+    ds = d["decay_sections_ms"]
+    assert set(ds) == {"events pass", "births", "deaths", "threshold", "kernel"}
+    assert all(v > 0 for v in ds.values()) and max(v for k, v in ds.items() if k != "kernel") <= ds["kernel"]
+    assert ds["kernel"] <= d["ours"]["decay"]["p95_ms"]
 
 
 def test_read_floor_touches_every_event():
@@ -348,3 +353,29 @@ def test_segment_point_offset_is_the_numpy_add():
             got = _offset(pts, x0, y0)
             assert got.dtype == np.int32 and got.shape == pts.shape
             np.testing.assert_array_equal(got, pts + np.array([x0, y0], dtype=np.int32))
+
+
+def test_decay_kernel_section_cycles_add_up_within_the_call():
+    """FastDecay.section_cycles: the four sections of each window add up to at most the kernel's count,
+    and the kernel's count (at the measured cycle rate) fits inside the wall time of the window() call."""
+    import time
+
+    from evperiscope.perception.fastdecay import SECTIONS, cycles_per_second
+
+    hz = cycles_per_second(0.02)
+    assert 1e8 < hz < 1e11
+    pl = Pipeline()
+    pc = pl.config.perception
+    fd = FastDecay(pl.camera.width, pl.camera.height)
+    margin = roi_margin(pc.open_kernel_px, pc.dilate_kernel_px)
+    assert fd.section_cycles.shape == (len(SECTIONS),)
+    for i, w in enumerate(_mixed_stream(10, seed=2)):
+        t0 = time.perf_counter()
+        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl._lookup, pc.nonzero_floor, pc.threshold_k,
+                  PEAK_FRACTION, margin)
+        wall = time.perf_counter() - t0
+        c = fd.section_cycles
+        assert np.all(c >= 0) and c[:4].sum() <= c[4]
+        assert c[4] / hz <= wall * 1.05 + 1e-6
+        if len(w) > 1000:
+            assert c[0] > 0  # the events pass took time

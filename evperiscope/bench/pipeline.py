@@ -17,6 +17,7 @@ from numba import njit
 from ..camera import CameraModel, default_camera
 from ..events import EVENT_DTYPE, Window
 from ..geometry import QuadGeometry, T_from_pose, transform_points
+from ..perception.fastdecay import SECTIONS, cycles_per_second
 
 HELP = "per-stage pipeline timings at 0.2, 1, 5, 20, 100 Mev/s and the speed-up over the paper's baseline"
 
@@ -222,7 +223,8 @@ WALL = STAGES[:6]
 
 
 class _CpuTimed:
-    """Wraps the pipeline's decay state: records the thread CPU time of each ``window`` call."""
+    """Wraps the pipeline's decay state: records the thread CPU time of each ``window`` call (and reads
+    the kernel's own section timings)."""
 
     def __init__(self, state) -> None:
         self.state = state
@@ -234,6 +236,10 @@ class _CpuTimed:
         out = self._window(*a, **kw)
         self.last_ms = (time.thread_time() - c0) * 1e3
         return out
+
+    def sections(self) -> np.ndarray:
+        """The compiled kernel's section cycle counts of the last window (:data:`fastdecay.SECTIONS`)."""
+        return self.state.section_cycles.copy()
 
 
 def add_arguments(parser) -> None:
@@ -283,6 +289,7 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
     ours: dict[str, list[float]] = {k: [] for k in STAGES}
     theirs: dict[str, list[float]] = {k: [] for k in STAGES}
     floor: list[float] = []
+    sections: list[np.ndarray] = []
     valid = 0
     n_ev = 0
     base = BaselinePipeline() if baseline else None
@@ -299,6 +306,7 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
                 ours[k].append(r.timings_ms[k])
             ours["decay cpu"].append(timed.last_ms)
             ours["cpu"].append((c1 - c0) * 1e3)
+            sections.append(timed.sections())
 
     def step_base(w):
         c0 = time.thread_time()
@@ -335,7 +343,7 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
                     step_base(w)
         # the memory floor last, over the same windows in the same order (by then back in main memory)
         floor = read_floor_ms(stored)
-    return ours, theirs, valid, n_ev / max(n_timed, 1), floor
+    return ours, theirs, valid, n_ev / max(n_timed, 1), floor, np.array(sections).reshape(-1, len(SECTIONS))
 
 
 def run(args):
@@ -344,10 +352,13 @@ def run(args):
     # compile (or load the numba cache) and warm up before anything is timed
     _time_rate(1.0, 5, args.altitude, False, warm=10)
     read_floor_ms([])
+    hz = cycles_per_second()
     rep = Report("evperiscope bench pipeline: per-window stages, synthetic propellers (seeded), one core")
     tab = rep.table("median / p95 per stage (ms)", ["Mev/s", "impl", *STAGES, "valid %"])
-    per_ev = rep.table("decay stage per event (CPU, median window), and the memory floor", [
-        "Mev/s", "events/window", "decay cpu ms", "ns/event", "rest of window cpu ms", "read events ms"])
+    per_ev = rep.table("decay stage per event (CPU, median window)", ["Mev/s", "events/window", "decay cpu ms",
+                                                                      "ns/event", "rest of window cpu ms"])
+    sec = rep.table("inside the decay kernel: median ms per window by section, and the memory floor",
+                    ["Mev/s", *SECTIONS, "read events"])
     ratio = rep.table("speed-up over the straightforward baseline (median per window, same run)",
                       ["Mev/s", "ours ms", "baseline ms", "ratio", "ours cpu ms", "baseline cpu ms", "cpu ratio",
                        "target ms", "meets (wall)", "meets (cpu)"])
@@ -355,8 +366,8 @@ def run(args):
     data = {}
     for rate in args.rates:
         n = max(20, args.windows // 3) if rate >= 50 else args.windows
-        ours, theirs, valid, ev_per_win, floor = _time_rate(rate, n, args.altitude, not args.no_baseline,
-                                                               inline=args.inline)
+        ours, theirs, valid, ev_per_win, floor, cyc = _time_rate(rate, n, args.altitude, not args.no_baseline,
+                                                                    inline=args.inline)
 
         def fmt(d):
             return [f"{np.median(d[k]):.3f} / {np.percentile(d[k], 95):.3f}" for k in STAGES]
@@ -364,11 +375,13 @@ def run(args):
         tab.add(f"{rate:g}", "ours", *fmt(ours), round(100.0 * valid / n, 1))
         dc = float(np.median(ours["decay cpu"]))
         per_ev.add(f"{rate:g}", int(round(ev_per_win)), round(dc, 4), round(dc * 1e6 / max(ev_per_win, 1), 1),
-                   round(float(np.median(np.subtract(ours["cpu"], ours["decay cpu"]))), 4),
-                   round(float(np.median(floor)), 4) if floor else "-")
+                   round(float(np.median(np.subtract(ours["cpu"], ours["decay cpu"]))), 4))
+        sec_ms = np.median(cyc, axis=0) / hz * 1e3 if cyc.shape[0] else np.full(len(SECTIONS), np.nan)
+        sec.add(f"{rate:g}", *[round(float(v), 4) for v in sec_ms], round(float(np.median(floor)), 4) if floor else "-")
         entry = {"ours": {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
                           for k, v in ours.items()}, "windows": n, "events_per_window": ev_per_win,
-                 "read_events_ms": float(np.median(floor)) if floor else None}
+                 "read_events_ms": float(np.median(floor)) if floor else None,
+                 "decay_sections_ms": {k: float(v) for k, v in zip(SECTIONS, sec_ms)}}
         mo = float(np.median(ours["total"]))
         co = float(np.median(ours["cpu"]))
         mb = cb = math.nan
@@ -406,9 +419,12 @@ def run(args):
                          "the timed windows are generated first, then ours and the baseline step through the "
                          "same windows in turns of %d consecutive windows (as windows handed over by a reader "
                          "thread; --inline generates each window just before it is timed)" % BLOCK)))
-    rep.notes.append("read events = one compiled pass touching each stored window's x, y, t (13-byte events), "
-                     "timed after ours and the baseline over the same windows: the memory floor of any decay "
-                     "stage on this machine (not measured with --inline)")
+    rep.notes.append("decay kernel sections: cycle counter (%.2f GHz here) read inside the compiled kernel each "
+                     "window; events pass = the scatter over the window's events, births = running sums and new "
+                     "live pixels, deaths = this window's death bucket, threshold = candidates, threshold and mask "
+                     "box; read events = one compiled pass touching each stored window's x, y, t (13-byte events), "
+                     "timed after ours and the baseline over the same windows: the memory floor of any decay stage "
+                     "on this machine (not measured with --inline)" % (hz / 1e9))
     rep.notes.append("ratio target >= 10x; timings are wall clock on a shared machine: a loaded machine "
                      "inflates every number (run it alone for the real figure)")
     return rep

@@ -81,6 +81,26 @@ def _llvm_prefetch(rw: int, locality: int, doc: str):
     return intrinsic(prefetch)
 
 
+@intrinsic
+def _cycles(typingctx):
+    """The CPU's cycle counter (``llvm.readcyclecounter``: the TSC on x86), for the kernel's section timings."""
+    sig = types.int64()
+
+    def codegen(context, builder, signature, args):
+        from llvmlite import ir
+
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(64), []),
+                                            "llvm.readcyclecounter")
+        return builder.call(fn, [])
+    return sig, codegen
+
+
+SECTIONS = ("events pass", "births", "deaths", "threshold", "kernel")
+"""What :attr:`FastDecay.section_cycles` holds per window (cycle counts of the last window): the scatter
+over the events, the running sums and new live pixels, the death bucket, the threshold / candidates /
+mask box, and the whole compiled kernel."""
+
+
 _prefetch = _llvm_prefetch(1, 3, "prefetch ``arr[idx]`` for writing, high temporal locality (the state)")
 _prefetch_stream = _llvm_prefetch(0, 0, "prefetch ``arr[idx]`` for reading, no temporal locality (the window's "
                                         "events, read once)")
@@ -260,11 +280,13 @@ def _push(b, j, chunks, cnext, bhead, btail, bfill, free, meta):
 @njit(cache=True, nogil=True)
 def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_prev, cand, old, rrf, rri, rrw,
             rlist, sums, ev, evb, t0, t1, k, t_ref, lut, base, lki, lkw, use_tab, width, height, tau_us, floor, k_std, peak_frac,
-            thr_prev, margin, ring, raw_sum, prefetch):
-    """One window. ``sums`` = [n, S1, S2] over live pixels in accumulator units (updated in place).
+            thr_prev, margin, ring, raw_sum, prefetch, cyc):
+    """One window. ``sums`` = [n, S1, S2] over live pixels in accumulator units (updated in place);
+    ``cyc`` gets the cycle counts of the window's sections (:data:`SECTIONS`).
 
     Returns (n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full_scan).
     """
+    c_in = _cycles()
     w_us = float(t1 - t0)
     rmask = ring - 1  # ring is a power of two: d % ring = d & rmask (d > 0)
     inv_w = 1.0 / width
@@ -275,6 +297,8 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
         nc = _scatter_raw(acc, cand, old, rrf, rri, rrw, rlist, ev, evb, t0, lut, base, width, height, prefetch)
     else:
         nc = _scatter(acc, cand, old, ev, evb, t0, lut, base, lki, lkw, use_tab, width, height)
+    c_ev = _cycles()
+    cyc[0] = c_ev - c_in
     # running sums and new live pixels, once per touched pixel (not per event); the touched pixels' peak
     amax = 0.0
     for q in range(nc):
@@ -291,6 +315,8 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
             if d <= k:
                 d = k + 1
             _push(d & rmask, j, chunks, cnext, bhead, btail, bfill, free, meta)
+    c_birth = _cycles()
+    cyc[1] = c_birth - c_ev
     # empty this window's death bucket
     b = k % ring
     c = bhead[b]
@@ -326,9 +352,13 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
     sums[0] = n_live
     sums[1] = s1
     sums[2] = s2
+    c_death = _cycles()
+    cyc[2] = c_death - c_birth
+    cyc[3] = 0
     if n_live <= 0:
         for q in range(nc):
             acc[cand[q]] = abs(acc[cand[q]])
+        cyc[4] = _cycles() - c_in
         return 0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, np.zeros((0, 0), dtype=np.uint8), False
     mean = scale * s1 / n_live
     var = scale * scale * s2 / n_live - mean * mean
@@ -393,6 +423,9 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
                 v0 = min(v0, v)
                 v1 = max(v1, v)
     if na == 0:
+        c_out = _cycles()
+        cyc[3] = c_out - c_death
+        cyc[4] = c_out - c_in
         return n_live, mean, std, vmax, thr, 0, 0, 0, np.zeros((0, 0), dtype=np.uint8), full
     x0 = max(0, u0 - margin)
     y0 = max(0, v0 - margin)
@@ -404,6 +437,9 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
         v = np.int64((j + 0.5) * inv_w)  # = j // width (exact for j < 2^31), no idiv
         u = j - v * width
         roi[v - y0, u - x0] = 255
+    c_out = _cycles()
+    cyc[3] = c_out - c_death
+    cyc[4] = c_out - c_in
     return n_live, mean, std, vmax, thr, na, x0, y0, roi, full
 
 
@@ -423,6 +459,23 @@ def _renormalize(acc, factor, sums):
     sums[0] = n
     sums[1] = s1
     sums[2] = s2
+
+
+@njit(cache=True, nogil=True)
+def _read_cycles():
+    return _cycles()
+
+
+def cycles_per_second(interval_s: float = 0.05) -> float:
+    """The cycle counter's rate (Hz), measured against ``time.perf_counter`` over ``interval_s``."""
+    import time
+
+    _read_cycles()
+    t0, c0 = time.perf_counter(), _read_cycles()
+    while time.perf_counter() - t0 < interval_s:
+        pass
+    t1, c1 = time.perf_counter(), _read_cycles()
+    return float(c1 - c0) / (t1 - t0)
 
 
 def pack_lookup(lookup) -> np.ndarray:
@@ -490,6 +543,8 @@ class FastDecay:
         self.rri = self.rrf.view(np.int32)
         self.rrw = self.rrf.view(np.float32)
         self.sums = np.zeros(3, dtype=np.float64)
+        self.section_cycles = np.zeros(len(SECTIONS), dtype=np.int64)
+        """Cycle counts of the last window's sections (:data:`SECTIONS`; :func:`cycles_per_second`)."""
         self._lk_src = None
         self._lki = self._lkw = None
         self.reset()
@@ -566,7 +621,7 @@ class FastDecay:
                       self.rlist, self.sums, ev, _bytes_of(ev),
                       np.int64(t0_us), np.int64(t1_us), np.int64(self.k), float(self.t_ref_us), lut, base, lki, lkw,
                       use, self.width, self.height, tau_us, float(floor), float(threshold_k), float(peak_fraction),
-                      float(self.thr_prev), int(margin_px), RING, raw, pf)
+                      float(self.thr_prev), int(margin_px), RING, raw, pf, self.section_cycles)
         n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full = out
         self.n_above = int(n_above)
         self.thr_prev = float(thr) if n_live else 0.0
@@ -664,4 +719,4 @@ class CapturedDecay:
         return cv2.convertScaleAbs(acc, dst=out, alpha=255.0 / m)
 
 
-__all__ = ["CapturedDecay", "FastDecay", "RING", "pack_lookup"]
+__all__ = ["CapturedDecay", "FastDecay", "RING", "SECTIONS", "cycles_per_second", "pack_lookup"]
