@@ -26,7 +26,10 @@ dense one. The image's state is mostly out of cache when a window starts, so the
 is the cache lines touched; the scatters prefetch the window's events (non-temporal:
 handed over by a reader, they are in main memory), the record and the accumulator of
 events ahead, and the death buckets the accumulator of the pixels ahead. The arrays
-sit in one block on transparent huge pages.
+sit in one 2 MB-aligned block. (They are *not* on huge pages here: the machine's transparent huge pages
+are in ``madvise`` mode and numpy's allocation is not advised, ``THPeligible: 0`` in smaps; backing the
+block explicitly with ``mmap`` + ``MADV_HUGEPAGE``, checked ``AnonHugePages``, measured no change, same-run
+A/B of the kernel at 1 and 20 Mev/s, session 4.)
 
 The sums are recomputed exactly at every renormalization of the accumulator
 (every ``RENORM_TAUS`` tau), which bounds float drift. Per window the cost is
@@ -501,9 +504,9 @@ def _bytes_of(ev: np.ndarray) -> np.ndarray:
     return ev.view(np.uint8) if ev.flags.c_contiguous and ev.shape[0] else _NO_BYTES
 
 
-def _hugepage_arrays(specs):
-    """Zeroed arrays ``[(shape, dtype), ...]`` carved from one 2 MB-aligned block (numpy advises the kernel
-    to back large blocks with transparent huge pages). Returns ``(block, arrays)``."""
+def _aligned_arrays(specs):
+    """Zeroed arrays ``[(shape, dtype), ...]`` carved from one 2 MB-aligned block (on 4 kB pages here: see
+    the module docstring). Returns ``(block, arrays)``."""
     sizes = [(int(np.prod(shape)) * np.dtype(dt).itemsize + 63) // 64 * 64 for shape, dt in specs]
     block = np.zeros(sum(sizes) + HUGE_PAGE, dtype=np.uint8)
     off = (-block.ctypes.data) % HUGE_PAGE
@@ -532,8 +535,8 @@ class FastDecay:
         self.btail = np.full(RING, -1, dtype=np.int32)
         self.bfill = np.zeros(RING, dtype=np.int32)
         self.meta = np.zeros(1, dtype=np.int64)
-        # the per-pixel arrays in one block on 2 MB pages (fewer TLB misses on the scattered accesses)
-        self._block, arrs = _hugepage_arrays([
+        # the per-pixel arrays in one 2 MB-aligned block (see the module docstring on huge pages)
+        self._block, arrs = _aligned_arrays([
             ((n,), np.float32), ((n_chunks, CHUNK), np.int32), ((n,), np.int32),
             ((n + 1,), np.int32), ((n + 1,), np.float32),  # cand / old: one spare slot (see _scatter)
             ((n + 1,), np.int32), ((n, 2), np.float64), ((n, 2), np.int32)])
