@@ -275,6 +275,44 @@ class Hdf5EventSource(EventSource):
             inf.warnings.append("file is truncated; counts cover the events before the cut")
         return inf
 
+    def quick_info(self, edge_rows: int = 4096) -> SourceInfo:
+        """Sensor size, time range and event count from the datasets' lengths and end rows.
+
+        ``n_events`` is the datasets' row count (after a cut, the rows stored before it), the
+        time range is the earliest in-sensor ``t`` (us) of the first ``edge_rows`` rows .. the
+        latest of the last ``edge_rows`` + 1: the same as :meth:`info` for a time-sorted file.
+        Only those rows are read. ``exact`` is False: ``n_on`` / ``n_off`` are 0 (not counted)
+        and events outside the sensor are not subtracted from ``n_events``. A file whose end
+        rows hold no event inside the sensor gets :meth:`info`, the full scan.
+        """
+        self._require_open()
+        k = max(1, int(edge_rows))
+        t0 = self._edge_time(0, min(self.n_rows, k), min)
+        t1 = self._edge_time(max(0, self.n_rows - k), self.n_rows, max)
+        if t0 is None or t1 is None:
+            info = self.info()
+            info.extra.setdefault("quick", {"n_events": "counted (no event inside the sensor at the ends)",
+                                            "time_range": "counted (no event inside the sensor at the ends)"})
+            return info
+        inf = SourceInfo(path=str(self.path), format=self.format, width=self.width, height=self.height,
+                         t_start_us=t0, t_end_us=t1 + 1, n_events=self.n_rows, exact=False)
+        inf.extra["rows"] = self.n_rows
+        inf.extra["quick"] = {
+            "n_events": "rows of the event datasets (exact unless events lie outside the sensor)",
+            "time_range": f"earliest t of the first {k} rows .. latest t of the last {k} rows + 1 "
+                          "(events inside the sensor; exact for a time-sorted file)"}
+        if self.truncated:
+            inf.warnings.append("file is truncated; counts cover the events before the cut")
+        return inf
+
+    def _edge_time(self, i: int, j: int, pick) -> int | None:
+        """``pick`` (min / max) of ``t`` (us) over the in-sensor events of rows ``[i, j)``; None if there are none."""
+        if j <= i:
+            return None
+        ev = self._read(i, j)
+        ev = ev[(ev["x"] < self.width) & (ev["y"] < self.height)]
+        return int(pick(ev["t"])) if ev.shape[0] else None
+
 
 class Hdf5Writer:
     """Append events to an HDF5 file in the original tool's layout (context manager).
