@@ -481,6 +481,18 @@ def cycles_per_second(interval_s: float = 0.05) -> float:
     return float(c1 - c0) / (t1 - t0)
 
 
+_WARM = []
+
+
+def _warm_up() -> None:
+    """Compile (or load from numba's cache) the kernels a run reaches only later, once per process: the
+    renormalization first runs after ``RENORM_TAUS`` tau (40 windows), and loading it then cost that
+    window ~3 ms."""
+    if not _WARM:
+        _renormalize(np.zeros(1, dtype=np.float32), 1.0, np.zeros(3))
+        _WARM.append(True)
+
+
 def pack_lookup(lookup) -> np.ndarray:
     """One 8-byte record per raw pixel: (rectified index as int32, area weight as float32), shape (N, 2) int32.
 
@@ -504,11 +516,21 @@ def _bytes_of(ev: np.ndarray) -> np.ndarray:
     return ev.view(np.uint8) if ev.flags.c_contiguous and ev.shape[0] else _NO_BYTES
 
 
+PAGE = 4096
+
+
 def _aligned_arrays(specs):
     """Zeroed arrays ``[(shape, dtype), ...]`` carved from one 2 MB-aligned block (on 4 kB pages here: see
-    the module docstring). Returns ``(block, arrays)``."""
+    the module docstring). Returns ``(block, arrays)``.
+
+    Every page of the block is written once here: ``np.zeros`` maps a large block lazily, so otherwise
+    each page faults on its first write in some later window (the candidate lists and death-bucket
+    chunks reach new pages for hundreds of windows): a few ms at construction instead of page faults in
+    the run's windows (at 100 Mev/s they were the p95 tail).
+    """
     sizes = [(int(np.prod(shape)) * np.dtype(dt).itemsize + 63) // 64 * 64 for shape, dt in specs]
     block = np.zeros(sum(sizes) + HUGE_PAGE, dtype=np.uint8)
+    block[::PAGE] = 0  # fault every page in now
     off = (-block.ctypes.data) % HUGE_PAGE
     out = []
     for (shape, dt), nb in zip(specs, sizes):
@@ -546,6 +568,7 @@ class FastDecay:
         self.rri = self.rrf.view(np.int32)
         self.rrw = self.rrf.view(np.float32)
         self.sums = np.zeros(3, dtype=np.float64)
+        _warm_up()
         self.section_cycles = np.zeros(len(SECTIONS), dtype=np.int64)
         """Cycle counts of the last window's sections (:data:`SECTIONS`; :func:`cycles_per_second`)."""
         self._lk_src = None
