@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,10 @@ from ._stream import finish_stream, progress, warn
 from .base import EventSource, SourceInfo
 
 BLOCK_BYTES = 1 << 20  # multiple of 4: whole EVT2 / EVT3 words; bounds memory per block
+PROBE_BYTES = 1 << 16  # quick_info: bytes decoded per probe (the tail and the rollover probes)
+MAX_PROBES = 256  # quick_info: more probes than this (a very long EVT 3 file): the full scan instead
+MAX_TAIL_BYTES = 1 << 22  # quick_info: the tail span grows up to this while it holds no event
+_BACK_TOLERANCE_US = 1 << 16  # quick_info: a span may start this much before the previous one ended
 
 # sensor generation named in plugin_name -> size
 _PLUGIN_SIZES = [
@@ -203,6 +208,140 @@ class RawEventSource(EventSource):
         inf.extra["out_of_bounds"] = self.stats.out_of_bounds
         inf.extra["header"] = dict(self.header)
         return inf
+
+    # ------------------------------------------------------------ quick_info
+    def quick_info(self, head_bytes: int = BLOCK_BYTES, probe_bytes: int = PROBE_BYTES) -> SourceInfo:
+        """Sensor size, time range and an estimated event count from the header and a few decoded spans.
+
+        The header gives the sensor size; the first ``head_bytes`` of the payload (the reader's first
+        block) are decoded for ``t_start_us`` (its earliest in-sensor event: exact for a time-sorted
+        file) and the last ``probe_bytes`` for ``t_end_us`` (its latest event + 1). A decoder started
+        mid-file knows the time only modulo its counter's period (EVT 3: 24 bits, 16.7 s; EVT 2: 34
+        bits, 4.8 h): probes are decoded in between (bisecting) until no stretch between two decoded
+        spans is expected to last over a quarter period (at the slower of the two spans' microseconds
+        per byte), so the rollovers can be chained (see :meth:`_chain`). ``n_events`` = events per
+        byte of the decoded spans x payload bytes (``exact`` False, ``n_on`` / ``n_off`` 0). Falls
+        back to :meth:`info` (the full scan, with its warnings) for a file ending in a partial word
+        (truncated), when a span holds no event, when more than ``MAX_PROBES`` probes would be
+        needed, or when the chained time is inconsistent (a gap of half a period, time going back).
+        """
+        if self.encoding is None:
+            self.open()
+        try:
+            quick = None if self._trailing else self._quick(max(4, int(head_bytes)), max(4, int(probe_bytes)))
+        except (InputError, OSError, ValueError, IndexError):  # unreadable or corrupt spans: the scan decides
+            quick = None
+        if quick is None:
+            info = self.info()
+            why = "file ends in a partial word" if self._trailing else "spans not decodable consistently"
+            info.extra.setdefault("quick", {"n_events": f"counted ({why})", "time_range": f"counted ({why})"})
+            return info
+        t0, t1, n_est, how = quick
+        inf = SourceInfo(path=str(self.path), format=self.format, width=self.width, height=self.height,
+                         encoding=self.encoding, t_start_us=t0 + self.t0_us, t_end_us=t1 + self.t0_us + 1,
+                         n_events=n_est, exact=False)
+        inf.extra["header"] = dict(self.header)
+        inf.extra["quick"] = how
+        return inf
+
+    def _quick(self, head_bytes: int, probe_bytes: int) -> tuple[int, int, int, dict] | None:
+        """(first t, last t (us, file clock), estimated events, how) or None when not decodable safely."""
+        word = 4 if self.encoding == "evt2" else 2
+        end = self._size - self._trailing
+        payload = end - self._offset
+        head = self._span(self._offset, self._offset + min(payload, head_bytes - head_bytes % word))
+        if head is None:
+            return None
+        if head.stop >= end:  # the first block is the whole payload: every event was decoded
+            return head.first, head.last, head.n, {"n_events": "counted (the first block is the whole file)",
+                                                   "time_range": "earliest .. latest event + 1 (whole file decoded)"}
+        tail = self._tail_span(max(head.stop, end - probe_bytes), end, word)
+        spans = [head]
+        plan = _ProbePlan(period=1 << (34 if self.encoding == "evt2" else 24), probe_bytes=probe_bytes, word=word)
+        if tail is None or not self._chain(head, tail, plan, spans):
+            return None
+        n_dec, b_dec = sum(s.n for s in spans), sum(s.stop - s.start for s in spans)
+        per_byte = n_dec / max(b_dec, 1)
+        how = {"n_events": f"estimate: {payload / 1e6:.2f} MB of payload x {per_byte:.4f} events per byte "
+                           f"({b_dec / 1e6:.2f} MB decoded: the first block, {len(spans) - 2} probe(s), the tail)",
+               "time_range": "earliest event of the first block (exact when time-sorted) .. latest event of the "
+                             f"last {tail.stop - tail.start} bytes + 1 (counter rollovers chained over "
+                             f"{len(spans) - 2} probe(s))"}
+        return head.first, tail.last, int(round(per_byte * payload)), how
+
+    def _chain(self, a: _Span, b: _Span, plan: _ProbePlan, spans: list[_Span]) -> bool:
+        """Put span ``b`` (times modulo the counter period) on span ``a``'s absolute clock.
+
+        When the stretch between them is expected to last over a quarter period (bytes between x
+        the slower span's us per byte), a probe of ``plan.probe_bytes`` is decoded in the middle
+        and both halves chained in turn. ``b`` gets the fewest rollovers that put its first event
+        no earlier than ``a``'s last (minus ``_BACK_TOLERANCE_US``). False (not safe) when probes
+        run out, a probe holds no event, the gap is half a period or more, or time goes back.
+        """
+        gap_bytes = b.start - a.stop
+        if gap_bytes * max(a.us_per_byte, b.us_per_byte) > plan.period // 4:
+            if gap_bytes < 2 * plan.probe_bytes or plan.probes >= MAX_PROBES:
+                return False
+            plan.probes += 1
+            mid = a.stop + (gap_bytes - plan.probe_bytes) // 2
+            mid = self._offset + (mid - self._offset) // plan.word * plan.word
+            m = self._span(mid, mid + plan.probe_bytes)
+            return m is not None and self._chain(a, m, plan, spans) and self._chain(m, b, plan, spans)
+        k = max(0, -((b.first - a.last + _BACK_TOLERANCE_US) // plan.period))
+        b.first, b.last = b.first + k * plan.period, b.last + k * plan.period
+        if b.first - a.last >= plan.period // 2 or b.last < a.last - _BACK_TOLERANCE_US:
+            return False
+        b.last = max(b.last, a.last)
+        spans.append(b)
+        return True
+
+    def _tail_span(self, start: int, end: int, word: int) -> _Span | None:
+        """:meth:`_span` of ``[start, end)``, grown backwards (x4, up to ``MAX_TAIL_BYTES``) until it holds an event."""
+        start = self._offset + (start - self._offset) // word * word
+        while True:
+            got = self._span(start, end)
+            if got is not None or start <= self._offset or end - start >= MAX_TAIL_BYTES:
+                return got
+            start = self._offset + max(0, (end - 4 * (end - start) - self._offset) // word * word)
+
+    def _span(self, start: int, stop: int) -> _Span | None:
+        """The in-sensor events of payload bytes ``[start, stop)``, decoded with a fresh codec state.
+
+        Times (us) are those of a decoder started at ``start`` (EVT 2 / 3 events before the span's
+        first time-high word are skipped); None when the span holds no event.
+        """
+        with open(self.path, "rb") as fh:
+            fh.seek(start)
+            buf = fh.read(stop - start)
+        ev, _ = codecs.get_decoder(self.encoding)(buf, self.width, self.height, None)
+        if ev.shape[0] == 0:
+            return None
+        return _Span(start, start + len(buf), int(ev["t"].min()), int(ev["t"].max()), int(ev.shape[0]))
+
+
+@dataclass
+class _Span:
+    """A decoded byte span of the payload: ``[start, stop)`` (file offsets), its earliest / latest event t (us)."""
+
+    start: int
+    stop: int
+    first: int
+    last: int
+    n: int
+
+    @property
+    def us_per_byte(self) -> float:
+        return (self.last - self.first) / max(self.stop - self.start, 1)
+
+
+@dataclass
+class _ProbePlan:
+    """What :meth:`RawEventSource._chain` needs: counter period (us), probe size and word size (bytes)."""
+
+    period: int
+    probe_bytes: int
+    word: int
+    probes: int = 0
 
 
 def _accumulate(inf: SourceInfo, ch: np.ndarray) -> None:
