@@ -25,6 +25,7 @@ from evperiscope.errors import DataWarning
 from evperiscope.events import rechunk_by_time
 from evperiscope.io import cdr
 from evperiscope.io.base import EventSource, SourceInfo, open_source
+from evperiscope.io.prophesee import write_raw
 from evperiscope.io.ros2 import McapWriter, _Ros2EventSource
 from evperiscope.observe import Observer
 from evperiscope.pipeline import Pipeline
@@ -216,3 +217,210 @@ def test_cli_run_header_and_info_quick(tmp_path):
     e = subprocess.run([sys.executable, "-m", "evperiscope", "info", str(SAMPLE)],
                        capture_output=True, text=True, timeout=120)
     assert f"events       {_exact(SAMPLE).n_events:,}  (ON" in e.stdout  # the exact count stays the default
+
+
+# ---------------------------------------------------------------- HDF5, Prophesee RAW, AEDAT4
+RAW_REAL = ["prophesee_raw/evt2_640x480_sparks.raw", "prophesee_raw/evt3_1280x720_street.raw"]
+AEDAT4_REAL = "dvxplorer_aedat4/dvxplorer_320x240_person.aedat4"
+
+
+def _counting_open(monkeypatch, module) -> list[int]:
+    """Count the bytes ``module`` reads through ``open`` (one list item per read call)."""
+    import builtins
+
+    got: list[int] = []
+
+    class Counting:
+        def __init__(self, fh) -> None:
+            self._fh = fh
+
+        def read(self, *a):
+            data = self._fh.read(*a)
+            got.append(len(data))
+            return data
+
+        def readline(self, *a):
+            data = self._fh.readline(*a)
+            got.append(len(data))
+            return data
+
+        def __getattr__(self, name):
+            return getattr(self._fh, name)
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            self._fh.close()
+
+    monkeypatch.setattr(module, "open", lambda *a, **k: Counting(builtins.open(*a, **k)), raising=False)
+    return got
+
+
+def _quick_and_exact(path, **quick_kw) -> tuple[SourceInfo, SourceInfo]:
+    with open_source(path) as src:
+        q = src.quick_info(**quick_kw)
+    return q, _exact(path)
+
+
+def _same_range(q: SourceInfo, exact: SourceInfo, tol: float = 0.1) -> None:
+    assert q.exact is False and exact.exact is True
+    assert (q.width, q.height, q.format) == (exact.width, exact.height, exact.format)
+    assert (q.t_start_us, q.t_end_us) == (exact.t_start_us, exact.t_end_us)
+    assert abs(q.n_events - exact.n_events) <= tol * exact.n_events
+    assert q.n_on == 0 and set(q.extra["quick"]) == {"n_events", "time_range"}
+
+
+@pytest.mark.parametrize("rel", RAW_REAL)
+@pytest.mark.parametrize("head", [1 << 20, 1 << 14])
+def test_real_raw_quick_matches_the_scan(rel, head):
+    """The default first block (the whole EVT 3 file) and a small one (the tail is decoded apart)."""
+    p = real_path(rel)
+    q, exact = _quick_and_exact(p, head_bytes=head, probe_bytes=1 << 14)
+    assert q.encoding == exact.encoding
+    if head < p.stat().st_size:
+        assert "estimate" in q.extra["quick"]["n_events"]
+    _same_range(q, exact, tol=0.05)
+
+
+def test_real_aedat4_quick_from_the_data_table(monkeypatch):
+    from evperiscope.io.aedat4 import Aedat4EventSource
+
+    p = real_path(AEDAT4_REAL)
+    exact = _exact(p)
+    monkeypatch.setattr(Aedat4EventSource, "_raw_chunks", lambda *a, **k: pytest.fail("events were read"))
+    monkeypatch.setattr(Aedat4EventSource, "info", lambda *a, **k: pytest.fail("info() was called"))
+    with open_source(p) as src:
+        q = src.quick_info()
+    _same_range(q, exact, tol=0.0)  # NumElements per packet: the exact count when all events are in the sensor
+    assert q.extra["n_imu"] == exact.extra["n_imu"] == 475 and q.extra["event_packets"] == 59
+    assert [(t.name, t.count) for t in q.topics] == [(t.name, t.count) for t in exact.topics]
+
+
+def test_written_aedat4_quick(tmp_path):
+    """The last events outside the sensor: the table's TimestampEnd still counts them (within the last packet)."""
+    from evperiscope.io.aedat4 import write_aedat4
+
+    ev = random_events(20_000, seed=11, span_us=400_000)
+    p = tmp_path / "a.aedat4"
+    write_aedat4(p, ev, W, H)
+    _same_range(*_quick_and_exact(p), tol=0.0)
+    ev["x"][-3:] = 700
+    write_aedat4(p, ev, W, H)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataWarning)
+        q, exact = _quick_and_exact(p)
+    assert q.t_start_us == exact.t_start_us and 0 < q.t_end_us - exact.t_end_us <= 400_000
+    assert q.t_end_us == int(ev["t"][-1]) + 1 and q.n_events == 20_000 and exact.n_events == 19_997
+
+
+def test_aedat4_without_table_falls_back_and_cut_file_fails_like_info(tmp_path):
+    import struct
+
+    from evperiscope.errors import InputError
+    from evperiscope.io.aedat4 import _fb_field, _read_io_header
+
+    p = real_path(AEDAT4_REAL)
+    data = bytearray(p.read_bytes())
+    _, _, pos, fb = _read_io_header(p)
+    struct.pack_into("<q", data, 18 + _fb_field(fb, struct.unpack_from("<I", fb, 0)[0], 1), -1)
+    none = tmp_path / "notable.aedat4"
+    none.write_bytes(bytes(data[:pos]))  # dataTablePosition -1, no table: dv-processing indexes it by a scan
+    with open_source(none) as src:
+        q = src.quick_info()
+    assert q.exact is True and q.n_events == 111_954 and q.extra["quick"]["n_events"].startswith("counted")
+    cut = tmp_path / "cut.aedat4"
+    for n in (len(data) - 10, pos - 5):  # inside the table; before it
+        cut.write_bytes(p.read_bytes()[:n])
+        for call in ("info", "quick_info"):  # the reader refuses a cut AEDAT4 at open: one clear error either way
+            with pytest.raises(InputError, match="AEDAT4"):
+                with open_source(cut) as src:
+                    getattr(src, call)()
+
+
+def test_hdf5_quick_reads_only_the_end_rows(tmp_path, monkeypatch):
+    from evperiscope.io.hdf5 import Hdf5EventSource, write_hdf5
+
+    ev = random_events(200_000, seed=12, span_us=2_000_000)
+    ev["x"][:5] = 900  # outside the sensor at both ends: the in-sensor range is what info() reports
+    ev["y"][-7:] = 900
+    p = tmp_path / "a.h5"
+    write_hdf5(p, ev, W, H)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataWarning)
+        exact = _exact(p)
+    rows = []
+    real = Hdf5EventSource._read
+    monkeypatch.setattr(Hdf5EventSource, "_read", lambda self, i, j: rows.append(j - i) or real(self, i, j))
+    monkeypatch.setattr(Hdf5EventSource, "info", lambda *a, **k: pytest.fail("info() was called"))
+    with open_source(p) as src:
+        q = src.quick_info()
+    assert sum(rows) <= 2 * 4096
+    _same_range(q, exact, tol=0.001)
+    assert q.n_events == 200_000 and exact.n_events == 200_000 - 12
+
+
+@pytest.mark.parametrize("evt", ["2.0", "3.0"])
+def test_written_raw_quick_chains_the_counter_rollovers(tmp_path, evt):
+    """60 s of EVT 3 crosses the 16.7 s counter three times: the probes between head and tail chain it."""
+    ev = random_events(400_000, seed=13, t0=5_000, span_us=60_000_000)
+    p = tmp_path / "a.raw"
+    write_raw(p, ev, W, H, evt)
+    q, exact = _quick_and_exact(p, head_bytes=1 << 16)
+    _same_range(q, exact, tol=0.02)
+    assert exact.t_end_us == int(ev["t"][-1]) + 1
+    probes = int(q.extra["quick"]["time_range"].split("chained over ")[1].split()[0])
+    assert probes == 0 if evt == "2.0" else probes >= 3
+
+
+def test_raw_quick_reads_a_small_part_of_a_large_file(tmp_path, monkeypatch):
+    from evperiscope.io import prophesee
+
+    ev = random_events(2_000_000, seed=14, t0=0, span_us=20_000_000)
+    p = tmp_path / "big.raw"
+    write_raw(p, ev, W, H, "3.0")
+    size = p.stat().st_size
+    got = _counting_open(monkeypatch, prophesee)
+    with open_source(p) as src:
+        got.clear()  # open() reads the header
+        q = src.quick_info()
+        quick_bytes = sum(got)
+        got.clear()
+        exact = src.info()
+    assert sum(got) >= size - 200  # the counter sees the scan's reads
+    assert quick_bytes < 0.3 * size, (quick_bytes, size)
+    _same_range(q, exact, tol=0.02)
+
+
+def test_raw_quick_on_a_cut_or_corrupt_file_falls_back_to_the_scan(tmp_path):
+    p = real_path(RAW_REAL[0])
+    data = p.read_bytes()
+    cut = tmp_path / "cut.raw"
+    cut.write_bytes(data[: len(data) * 2 // 3 + 1])  # a partial last word
+    with pytest.warns(DataWarning, match="partial word"):
+        with open_source(cut) as src:
+            q = src.quick_info()
+    assert q.exact is True and q.extra["quick"]["n_events"] == "counted (file ends in a partial word)"
+    bad = tmp_path / "bad.raw"
+    noise = np.random.default_rng(15).integers(0, 256, 70_000, dtype=np.uint8).tobytes()
+    bad.write_bytes(data[:-70_000] + noise)  # garbage at the end: the tail's times do not chain
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DataWarning)
+        with open_source(bad) as src:
+            q = src.quick_info(head_bytes=1 << 16)
+        exact = _exact(bad)
+    assert q.exact is True and (q.t_start_us, q.t_end_us, q.n_events) == (exact.t_start_us, exact.t_end_us,
+                                                                          exact.n_events)
+
+
+def test_cli_run_and_info_quick_on_a_real_raw():
+    p = real_path(RAW_REAL[0])
+    r = subprocess.run([sys.executable, "-m", "evperiscope", "run", str(p), "--detect-only", "--rotors", "2",
+                        "--no-progress"], capture_output=True, text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    assert "prophesee-raw" in r.stderr.splitlines()[0] and "(about 521,830 events) over 0.10 s" in r.stderr
+    assert r.stderr.splitlines()[-1].startswith("20 windows, 521252 events")
+    q = subprocess.run([sys.executable, "-m", "evperiscope", "info", "--quick", str(p)],
+                       capture_output=True, text=True, timeout=120)
+    assert q.returncode == 0, q.stderr
+    assert "events       about 521,830" in q.stdout and "(0.095872 s)" in q.stdout
