@@ -22,6 +22,46 @@ from .events import iter_windows
 from .observe import Frame, Observer, ObserverGroup, RunInfo
 
 
+WARM_UP_WINDOWS = 40
+"""Synthetic windows :func:`warm_up` steps: a cold start, acquisition, first pose and tracking."""
+
+
+def warm_up(pipeline, windows: int = WARM_UP_WINDOWS) -> float:
+    """Load every compiled kernel ``pipeline`` will reach, before its first real window; returns seconds.
+
+    numba compiles (or loads from its cache) each kernel on its first call: without this, a run's first
+    windows and its first acquisition (first pose, first EKF update, first rim fits) took 10-35 ms each,
+    7 of a 5 ms window's budget (measured: about 75 ms over four windows of a fresh process). A live
+    source or a real-time replay then falls behind right when the UAV is found. The warm-up steps a
+    throw-away pipeline with the same camera, config and mode over a seeded synthetic hover (the
+    benchmark's propeller stream, 1.5 m: sparse then dense windows, with an attitude input after the
+    first pose); ``pipeline`` itself is not touched, so its outputs are the same with or without it.
+    """
+    from .bench.pipeline import PropellerEvents
+    from .estimation.attitude import AttitudeSample
+    from .events import Window
+    from .geometry import T_from_pose
+    from .pipeline import Pipeline
+
+    t0 = time.perf_counter()
+    scratch = Pipeline(pipeline.config, pipeline.camera, detect_only=pipeline.detect_only,
+                       compiled_ekf=pipeline.compiled_ekf)
+    T = T_from_pose(0.05, -0.03, 1.5, 0.02, -0.01, 0.3)
+    g = pipeline.config.geometry
+    gens = [PropellerEvents(pipeline.camera, g, rate, noise_frac=0.05, seed=1 + i)
+            for i, rate in enumerate((1e6, 2e7))]
+    w_us = int(pipeline.config.perception.window_us)
+    t_us = 1_000_000
+    g_body = T[:3, :3].T @ np.array([0.0, 0.0, -1.0])  # gravity in the body for a camera looking up
+    for k in range(int(windows)):
+        gen = gens[1] if k >= windows - 2 else gens[0]  # the dense scatter in the last two windows
+        ev = gen.events(t_us, t_us + w_us, T)
+        att = AttitudeSample(t_us + w_us, g_body) if k >= 25 else None  # tracking by then
+        scratch.step(Window(k, t_us, t_us + w_us, ev), attitude=att)
+        t_us += w_us
+    return time.perf_counter() - t0
+
+
 class RunControl:
     """Thread-safe remote control of a :class:`Runner` (applied between windows)."""
 
@@ -192,7 +232,7 @@ class Runner:
     def __init__(self, source, pipeline, observers: list[Observer] | None = None,
                  control: RunControl | None = None, realtime: bool = False, t_start_us: int | None = None,
                  t_end_us: int | None = None, ground_truth=None, name: str | None = None,
-                 progress: bool = False, attitude=None) -> None:
+                 progress: bool = False, attitude=None, warm: bool | None = None) -> None:
         self.source = source
         self.pipeline = pipeline
         self.observers = ObserverGroup(list(observers or []))
@@ -205,6 +245,16 @@ class Runner:
         self.progress = progress
         self.attitude = attitude
         """Optional attitude input handed to every ``pipeline.step`` (an AttitudeTable: estimation/attitude.py)."""
+        self.warm = warm
+        """:func:`warm_up` before the first window: None (default) = when it matters, a real-time replay or
+        a live source; True / False = always / never."""
+
+    def _wants_warm_up(self) -> bool:
+        if self.warm is not None:
+            return bool(self.warm)
+        from .io.live import LiveEventSource
+
+        return bool(self.realtime) or isinstance(self.source, LiveEventSource)
 
     def _log(self, t_us: int, level: str, text: str) -> None:
         self.observers.on_log(t_us, level, text)
@@ -212,6 +262,8 @@ class Runner:
     def run(self) -> dict:
         summ = RunSummary()
         wall0 = time.perf_counter()
+        # before the source opens: a live source's reader would queue (and drop) events meanwhile
+        warm_s = warm_up(self.pipeline) if self._wants_warm_up() else None
         with self.source as src:
             info = None
             try:
@@ -224,6 +276,9 @@ class Runner:
             self.observers.on_start(RunInfo(name=self.name, camera=self.pipeline.camera,
                                             config=self.pipeline.config, source=info,
                                             has_ground_truth=self.ground_truth is not None))
+            if warm_s is not None:
+                self._log(int(info.t_start_us or 0) if info is not None else 0, "info",
+                          f"compiled kernels warmed up in {warm_s * 1e3:.0f} ms before the first window")
             bar = None
             if self.progress:
                 from tqdm import tqdm

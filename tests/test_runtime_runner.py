@@ -227,3 +227,60 @@ def test_run_on_a_smaller_sensor_says_the_default_model_was_scaled(capsys, tmp_p
     assert main(["run", str(bag), "--calib", str(calib), "--detect-only", "--no-progress"]) == 1
     lines = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
     assert len(lines) == 1 and "calibration is 640x480 but the recording's sensor is 346x260" in lines[0]
+
+
+WARM_KERNELS = {"fastdecay": ["_kernel"], "cluster": ["_rim_fit", "_kmeanspp", "_lloyd4"],
+                "ekf": ["_full_update", "_gravity_update", "_predict"], "ordering": ["_associate_perm"],
+                "tracker": ["_valid_pairs"]}
+
+
+def test_warm_up_loads_every_kernel_in_a_fresh_process():
+    """In a fresh interpreter nothing is compiled; after warm_up the kernels of the decay, k-means++ /
+    Lloyd, the rim fit, the tracker, the association, the EKF update and the attitude update are."""
+    import json
+    import subprocess
+    import sys
+
+    code = (
+        "import json\n"
+        "from evperiscope.pipeline import Pipeline\n"
+        "from evperiscope.runtime import warm_up\n"
+        "from evperiscope.perception import fastdecay, cluster, tracker\n"
+        "from evperiscope.estimation import ekf, ordering\n"
+        f"K = {WARM_KERNELS!r}\n"
+        "mods = dict(fastdecay=fastdecay, cluster=cluster, tracker=tracker, ekf=ekf, ordering=ordering)\n"
+        "count = lambda: {m + '.' + f: len(getattr(mods[m], f).signatures) for m, fs in K.items() for f in fs}\n"
+        "pl = Pipeline()\n"
+        "before = count()\n"
+        "warm_up(pl)\n"
+        "print(json.dumps({'before': before, 'after': count()}))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    d = json.loads(r.stdout.strip().splitlines()[-1])
+    assert all(v == 0 for v in d["before"].values()), d["before"]
+    assert all(v >= 1 for v in d["after"].values()), d["after"]
+
+
+def test_warm_up_leaves_the_pipeline_alone_and_runner_warms_only_when_it_matters(events):
+    """The pipeline's outputs are the same with and without warm_up; Runner warms up for a real-time replay
+    (and says so in the log), not for a plain replay, and never with warm=False."""
+    from evperiscope.events import iter_windows
+    from evperiscope.runtime import warm_up
+
+    a, b = Pipeline(), Pipeline()
+    assert warm_up(a) > 0
+    n_valid = 0
+    for w in iter_windows(rechunk_by_time(events[events["t"] < T0 + 150_000], 3000), 5000, t0_us=T0):
+        ra, rb = a.step(w), b.step(w)
+        assert ra.track_state == rb.track_state and ra.threshold == rb.threshold
+        np.testing.assert_array_equal(ra.raw_centroids, rb.raw_centroids)
+        assert (ra.state is None) == (rb.state is None)
+        if ra.state is not None:
+            np.testing.assert_array_equal(ra.state, rb.state)
+            n_valid += 1
+    assert n_valid > 5  # the comparison reached tracking
+    short = events[events["t"] < T0 + 20_000]
+    for realtime, warm, expect in ((True, None, True), (False, None, False), (True, False, False)):
+        rec = Recorder()
+        Runner(MemorySource(short), Pipeline(), [rec], realtime=realtime, warm=warm).run()
+        assert any("warmed up" in text for _, _, text in rec.logs) == expect, (realtime, warm, rec.logs)

@@ -160,6 +160,10 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
     if start_on_pad:
         place_on_pad(sim)
     pipe = Pipeline(cfg, sim.camera)
+    if realtime or mavlink:
+        from ..runtime import warm_up
+
+        warm_up(pipe)  # no first-call compile stalls on the wall clock (the pipeline itself is untouched)
     obs = ObserverGroup(list(observers))
     mission = Mission(cfg.control, land_after_s=land_after_s, on_log=obs.on_log)
     log = McapCommandLog(mcap_log) if mcap_log else None
