@@ -418,7 +418,8 @@ def test_cli_run_and_info_quick_on_a_real_raw():
     r = subprocess.run([sys.executable, "-m", "evperiscope", "run", str(p), "--detect-only", "--rotors", "2",
                         "--no-progress"], capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr
-    assert "prophesee-raw" in r.stderr.splitlines()[0] and "(about 521,830 events) over 0.10 s" in r.stderr
+    head = r.stderr.splitlines()[0]
+    assert "prophesee-raw, about 521,830 events over 0.10 s" in head and "event messages" not in head
     assert r.stderr.splitlines()[-1].startswith("20 windows, 521252 events")
     q = subprocess.run([sys.executable, "-m", "evperiscope", "info", "--quick", str(p)],
                        capture_output=True, text=True, timeout=120)

@@ -4,9 +4,10 @@ Topics, message types and counts, the number of events (ON / OFF, triggers
 apart), time range, sensor size and event rate. ``--json`` prints the same as
 one JSON object; ``--strict`` turns data warnings (truncation, out-of-sensor
 events, reordering) into an error. Every event is counted (exact figures);
-``--quick`` reads only the file's summary where it has one (MCAP statistics and
-chunk index, a ROS 2 sqlite bag's index): the time range and message counts
-without scanning, the event count an estimate marked as such.
+``--quick`` reads only what gives the figures without scanning (MCAP statistics
+and chunk index, a ROS 2 sqlite bag's index, HDF5 dataset lengths and end rows,
+AEDAT4's file data table, a Prophesee RAW file's header, first block and tail):
+the time range without a scan, the event count an estimate marked as such.
 """
 
 from __future__ import annotations

@@ -166,8 +166,10 @@ def main(args) -> int:
                                      name=Path(args.source).name, preview_commands=True)
     if getattr(info, "exact", True):
         what = f"{info.n_events or '?'} events"
-    else:  # from the summary: the message count is known, the event count only estimated (evperiscope info counts)
-        what = f"{info.extra.get('event_messages', '?')} event messages (about {info.n_events:,} events)"
+    elif "event_messages" in info.extra:  # a bag's summary: messages counted, events estimated (info counts)
+        what = f"{info.extra['event_messages']} event messages (about {info.n_events:,} events)"
+    else:  # HDF5 / AEDAT4 / RAW quick summaries: no message count
+        what = f"about {info.n_events:,} events"
     if info.t_start_us is not None and info.t_end_us is not None:
         what += f" over {info.duration_s:.2f} s"
     print(f"evperiscope run: {Path(args.source).name}: {info.format}, {what}, "

@@ -111,7 +111,8 @@ class EventSource(abc.ABC):
 
         What a run needs before its first window (the time range for ``--start``/``--end``,
         seeking and progress). The default is :meth:`info` (exact); readers with a cheap
-        summary (MCAP statistics and chunk index, ROS 2 sqlite bags) override it and return
+        summary (MCAP statistics and chunk index, ROS 2 sqlite bags, HDF5 dataset lengths, AEDAT4's
+        file data table, a RAW file's first block and tail) override it and return
         ``exact=False`` with an estimated ``n_events``. Falls back to :meth:`info` (with its
         warnings) when there is no usable summary, e.g. a truncated MCAP.
         """
