@@ -249,12 +249,15 @@ class Runner:
         """:func:`warm_up` before the first window: None (default) = when it matters, a real-time replay or
         a live source; True / False = always / never."""
 
+    def _is_live(self) -> bool:
+        from .io.live import LiveEventSource
+
+        return isinstance(self.source, LiveEventSource)
+
     def _wants_warm_up(self) -> bool:
         if self.warm is not None:
             return bool(self.warm)
-        from .io.live import LiveEventSource
-
-        return bool(self.realtime) or isinstance(self.source, LiveEventSource)
+        return bool(self.realtime) or self._is_live()
 
     def _log(self, t_us: int, level: str, text: str) -> None:
         self.observers.on_log(t_us, level, text)
@@ -262,8 +265,10 @@ class Runner:
     def run(self) -> dict:
         summ = RunSummary()
         wall0 = time.perf_counter()
-        # before the source opens: a live source's reader would queue (and drop) events meanwhile
-        warm_s = warm_up(self.pipeline) if self._wants_warm_up() else None
+        warm = self._wants_warm_up()
+        # a live source: before it opens (its reader would queue, and drop, events meanwhile); a file:
+        # after on_start, so what a tuning panel sends meanwhile is stamped at the recording's start
+        warm_s = warm_up(self.pipeline) if warm and self._is_live() else None
         with self.source as src:
             info = None
             try:
@@ -276,6 +281,8 @@ class Runner:
             self.observers.on_start(RunInfo(name=self.name, camera=self.pipeline.camera,
                                             config=self.pipeline.config, source=info,
                                             has_ground_truth=self.ground_truth is not None))
+            if warm and warm_s is None:
+                warm_s = warm_up(self.pipeline)
             if warm_s is not None:
                 self._log(int(info.t_start_us or 0) if info is not None else 0, "info",
                           f"compiled kernels warmed up in {warm_s * 1e3:.0f} ms before the first window")
