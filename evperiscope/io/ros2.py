@@ -621,9 +621,12 @@ class _EventDecoder:
     def decode(self, data: bytes) -> np.ndarray:
         if self.msgtype in EVENT_ARRAY_TYPES:
             return cdr.decode_event_array(data)[0]
+        return self.decode_packet(cdr.parse_event_packet(data))
+
+    def decode_packet(self, pkt: cdr.EventPacketMsg) -> np.ndarray:
+        """The events of one parsed EventPacket (the ROS 1 reader parses its own framing, then calls this)."""
         from . import codecs
 
-        pkt = cdr.parse_event_packet(data)
         if pkt.is_bigendian:
             raise InputError("big-endian EventPacket payloads are not supported")
         if self.encoding is None:
