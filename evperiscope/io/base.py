@@ -131,6 +131,7 @@ READERS: dict[str, str] = {
     ".hdf5": "evperiscope.io.hdf5:Hdf5EventSource",
     ".aedat4": "evperiscope.io.aedat4:Aedat4EventSource",
     ".raw": "evperiscope.io.prophesee:RawEventSource",
+    ".bag": "evperiscope.io.ros1:RosbagEventSource",
 }
 
 
@@ -143,7 +144,8 @@ def open_source(path: str | Path, topic: str | None = None, strict: bool = False
     """The right reader for ``path`` (not yet opened: use it as a context manager).
 
     A directory holding a ROS 2 bag (``metadata.yaml`` + ``.db3`` / ``.mcap``)
-    opens its storage file. Live sources (``evperiscope.io.live``): ``dv://HOST:PORT`` /
+    opens its storage file; a ROS 1 bag is a ``.bag`` file (or any file starting with ``#ROSBAG V``,
+    e.g. a recorder's unindexed ``.bag.active``). Live sources (``evperiscope.io.live``): ``dv://HOST:PORT`` /
     ``tcp://HOST:PORT`` (a DV network stream) and ``camera`` / ``camera:SERIAL``.
     """
     if isinstance(path, str):
@@ -173,6 +175,8 @@ def open_source(path: str | Path, topic: str | None = None, strict: bool = False
             ext = ".aedat4"
         elif head.startswith(b"%"):
             ext = ".raw"
+        elif head.startswith(b"#ROSBAG V"):
+            ext = ".bag"
         else:
-            raise InputError(f"{p}: unknown recording format (expected .mcap, .db3, .h5, .aedat4 or .raw)")
+            raise InputError(f"{p}: unknown recording format (expected .mcap, .db3, .bag, .h5, .aedat4 or .raw)")
     return _load(READERS[ext])(p, topic=topic, strict=strict, **kw)
