@@ -16,7 +16,7 @@ def register(sub) -> None:
                        description="Convert a recording; the output format follows the extension: .mcap "
                                    "(dv_ros2_msgs/EventArray), .h5/.hdf5 (the original tool's layout), .aedat4, "
                                    ".raw (Prophesee EVT 3.0), or .tum/.txt with --poses TOPIC. Streams in chunks.")
-    p.add_argument("input", help="recording: .mcap, .db3 (or bag folder), .h5, .aedat4, .raw")
+    p.add_argument("input", help="recording: .mcap, .db3 (or bag folder), .bag (ROS 1, read only), .h5, .aedat4, .raw")
     p.add_argument("output", help="output file: .mcap, .h5, .hdf5, .aedat4, .raw, or .tum/.txt with --poses")
     p.add_argument("--topic", help="event topic / stream of the input (default: the only one)")
     p.add_argument("--poses", metavar="TOPIC", help="write this PoseStamped/Odometry topic as a TUM trajectory")

@@ -5,7 +5,7 @@ apart), time range, sensor size and event rate. ``--json`` prints the same as
 one JSON object; ``--strict`` turns data warnings (truncation, out-of-sensor
 events, reordering) into an error. Every event is counted (exact figures);
 ``--quick`` reads only what gives the figures without scanning (MCAP statistics
-and chunk index, a ROS 2 sqlite bag's index, HDF5 dataset lengths and end rows,
+and chunk index, a ROS 2 sqlite bag's index, a ROS 1 bag's index, HDF5 dataset lengths and end rows,
 AEDAT4's file data table, a Prophesee RAW file's header, first block and tail):
 the time range without a scan, the event count an estimate marked as such.
 """
@@ -23,12 +23,12 @@ def register(sub) -> None:
     p = sub.add_parser("info", help="summarize a recording (topics, counts, time range, sensor size)",
                        description="Topics, message types and counts, the number of events (ON / OFF, "
                                    "triggers apart), time range, sensor size and event rate of a recording.")
-    p.add_argument("file", help="recording: .mcap, .db3 (or bag folder), .h5, .aedat4, .raw")
+    p.add_argument("file", help="recording: .mcap, .db3 (or bag folder), .bag (ROS 1), .h5, .aedat4, .raw")
     p.add_argument("--topic", help="event topic / stream (default: the only one)")
     p.add_argument("--strict", action="store_true", help="treat truncation and other data warnings as errors")
     p.add_argument("--json", action="store_true", help="print a machine-readable JSON object on stdout")
     p.add_argument("--quick", action="store_true",
-                   help="summary only (MCAP / .db3): time range and message counts without counting every event "
+                   help="summary only (MCAP / .db3 / ROS 1 .bag): time range and message counts without counting every event "
                         "(event count estimated); other formats are counted as usual")
     p.add_argument("--progress", action="store_true", default=None,
                    help="show a progress bar on stderr (default: only on a terminal)")
@@ -105,7 +105,7 @@ def render(inf) -> str:
         lines.append("")
         w = max(len("topic"), *(len(t.name) for t in inf.topics))
         wt = max(len("type"), *(len(t.msgtype) for t in inf.topics))
-        what = "messages" if inf.format in ("mcap", "ros2-db3", "ros2") else "samples"
+        what = "messages" if inf.format in ("mcap", "ros2-db3", "ros2", "rosbag1") else "samples"
         lines.append(f"{'topic'.ljust(w)}  {'type'.ljust(wt)}  {what.rjust(8)}")
         lines.append(f"{'-' * w}  {'-' * wt}  --------")
         for t in inf.topics:

@@ -11,7 +11,7 @@ HELP = "track the propellers of a recording and estimate T_cam_body (exports TUM
 
 def register(sub) -> None:
     p = sub.add_parser("run", help=HELP, description=HELP)
-    p.add_argument("source", help="recording (.mcap, .db3 or bag folder, .h5, .aedat4, .raw)")
+    p.add_argument("source", help="recording (.mcap, .db3 or bag folder, .bag (ROS 1), .h5, .aedat4, .raw)")
     p.add_argument("--calib", help="calibration file (OpenCV XML/YAML or ROS camera_info YAML); "
                                    "default: the recording's camera_info, else the DVXplorer Micro default")
     p.add_argument("--config", help="TOML config or the original ROS 2 parameter YAML")

@@ -1,7 +1,7 @@
 """Convert recordings between the formats we can write (a notebook calls this too).
 
 ``convert(in_path, out_path)`` streams the events of any readable recording
-(MCAP, .db3, HDF5, AEDAT4, Prophesee RAW) into the format named by the output
+(MCAP, .db3, ROS 1 .bag, HDF5, AEDAT4, Prophesee RAW) into the format named by the output
 extension: ``.mcap`` (``dv_ros2_msgs/msg/EventArray`` messages of
 ``packet_us``, plus the source's CameraInfo when it has one), ``.h5`` /
 ``.hdf5`` (the original tool's layout), ``.aedat4``, ``.raw`` (Prophesee
