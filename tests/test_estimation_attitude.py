@@ -269,3 +269,39 @@ def test_run_attitude_topic_on_a_simulated_bag(tmp_path, capsys):
         assert len(e) > 50
         errs[name] = np.sqrt(np.mean(np.square(e), axis=0))
     assert errs["vis"].max() > 3.0 and errs["att"].max() < 0.6, errs
+
+
+def test_background_loader_answers_like_the_table_and_reports_errors(tmp_path):
+    """read_attitude(..., background=True): the topic is checked at once (one clear error), the samples
+    come from a thread while the run goes; every query (forward, then back after a seek) gives the
+    finished table's answer; an error of the reader surfaces in nearest()."""
+    from evperiscope.estimation.attitude import AttitudeLoader
+    from evperiscope.sim.simulator import Simulator
+
+    bag = tmp_path / "h2.mcap"
+    Simulator.from_scenario("hover-2m", seed=5, duration_s=0.5).run_to_mcap(bag, progress=False)
+    tab = read_attitude(bag, "/uav/vio/odom")
+    with pytest.raises(InputError, match="no topic '/nope'"):
+        read_attitude(bag, "/nope", background=True)
+    with pytest.raises(InputError, match="has type 'dv_ros2_msgs/msg/EventArray'"):
+        read_attitude(bag, "/dvs/events", background=True)
+    loader = read_attitude(bag, "/uav/vio/odom", background=True)
+    assert isinstance(loader, AttitudeLoader) and loader.expected == len(tab)
+    t0, t1 = int(tab.t_us[0]), int(tab.t_us[-1])
+    queries = list(range(t0 - 50_000, t1 + 50_000, 5000)) + [t0 + 20_000, t0]  # then a seek back
+    for q in queries:
+        a, b = tab.nearest(q, 100_000), loader.nearest(q, 100_000)
+        assert (a is None) == (b is None), q
+        if a is not None:
+            assert a.t_us == b.t_us and np.allclose(a.gravity_body, b.gravity_body, rtol=0, atol=1e-15)
+    assert len(loader.wait()) == len(tab)
+
+    def broken():
+        yield 1_000, np.eye(4)
+        raise InputError("cannot deserialise a nav_msgs/msg/Odometry message (cut)")
+
+    bad = AttitudeLoader(broken)
+    with pytest.raises(InputError, match="cannot deserialise"):  # the reader failed before passing t
+        bad.nearest(10_000_000, 1000)
+    with pytest.raises(InputError, match="cannot deserialise"):
+        bad.wait()

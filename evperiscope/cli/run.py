@@ -149,7 +149,7 @@ def main(args) -> int:
     if args.attitude_topic:
         from ..estimation.attitude import read_attitude
 
-        attitude = read_attitude(args.source, args.attitude_topic)
+        attitude = read_attitude(args.source, args.attitude_topic, background=True)  # read while running
     gt = read_ground_truth(args.source) if Path(args.source).suffix.lower() in (".mcap", ".db3") \
         or Path(args.source).is_dir() else None
     if args.paused and not args.tune:
@@ -175,13 +175,17 @@ def main(args) -> int:
     print(f"evperiscope run: {Path(args.source).name}: {info.format}, {what}, "
           f"camera from {cam_from}, {cfg.geometry.n_rotors} rotors"
           + (", ground truth found" if gt is not None else "")
-          + (f", attitude input {args.attitude_topic} ({len(attitude)} samples)" if attitude is not None else ""),
+          + (f", attitude input {args.attitude_topic} ({attitude.expected} messages)" if attitude is not None else ""),
           file=sys.stderr)
     runner = Runner(src, pipeline, observers, control=control, realtime=args.realtime or args.tune,
                     t_start_us=t_start,
                     t_end_us=t_end, ground_truth=gt, name=Path(args.source).name,
                     progress=not args.no_progress and sys.stderr.isatty(), attitude=attitude)
-    summary = runner.run()
+    try:
+        summary = runner.run()
+    finally:
+        if attitude is not None:
+            attitude.close()
     med = summary["median_ms"]
     print(f"{summary['windows']} windows, {summary['events']} events, valid pose in "
           f"{100 * summary['valid_fraction']:.1f} % of windows, median {med.get('total', float('nan')):.3f} ms "

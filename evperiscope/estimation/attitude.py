@@ -129,6 +129,95 @@ class AttitudeTable:
         return AttitudeSample(int(ts[best]), self.gravity_body[best], gc)
 
 
+class AttitudeLoader:
+    """An attitude table filled by a background thread while the run goes (``read_attitude(...,
+    background=True)``): the run starts at once instead of after a pass over the whole bag.
+
+    ``make_iter()`` yields ``(t_us, T_world_body (4, 4))`` in the bag's order (gravity-aligned poses, as
+    :meth:`AttitudeTable.from_poses`). :meth:`nearest` (same answer as the finished table's) waits,
+    when needed, until the loader has read past ``t_us + max_age_us`` or reached the end; an error of the
+    loader is raised there. ``expected``: the topic's message count, when known. Every sample is kept
+    (32 bytes each: 30 Hz for an hour is 3.5 MB), so seeking back needs no re-read.
+    """
+
+    def __init__(self, make_iter, expected: int | None = None, name: str = "evperiscope-attitude") -> None:
+        import threading
+
+        self.expected = expected
+        self._t: list[int] = []
+        self._g: list[np.ndarray] = []
+        self._done = False
+        self._error: BaseException | None = None
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, args=(make_iter,), name=name, daemon=True)
+        self._thread.start()
+
+    def _work(self, make_iter) -> None:
+        import bisect
+
+        try:
+            for t_us, T in make_iter():
+                if self._stop.is_set():
+                    break
+                g = -np.asarray(T, dtype=np.float64)[2, :3]  # R^T (0, 0, -1): minus R's third row
+                n = float(np.linalg.norm(g))
+                if not (math.isfinite(n) and n > 0):
+                    continue
+                with self._cond:
+                    i = bisect.bisect_right(self._t, int(t_us))  # stamps are almost always in order
+                    self._t.insert(i, int(t_us))
+                    self._g.insert(i, g / n)
+                    self._cond.notify_all()
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller of nearest()
+            self._error = exc
+        finally:
+            with self._cond:
+                self._done = True
+                self._cond.notify_all()
+
+    def _wait_past(self, t_us: int) -> None:
+        with self._cond:
+            while not self._done and (not self._t or self._t[-1] < t_us):
+                self._cond.wait(0.5)
+        if self._error is not None:
+            raise self._error
+
+    def wait(self) -> "AttitudeLoader":
+        """Block until the whole topic is read (raises the loader's error); returns self."""
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+        return self
+
+    def nearest(self, t_us: int, max_age_us: int) -> AttitudeSample | None:
+        """As :meth:`AttitudeTable.nearest` (after waiting until the loader has read far enough)."""
+        import bisect
+
+        self._wait_past(int(t_us) + int(max_age_us))
+        with self._cond:
+            ts = self._t
+            j = bisect.bisect_left(ts, int(t_us))
+            best, bd = -1, max_age_us + 1
+            for c in (j - 1, j):
+                if 0 <= c < len(ts):
+                    d = abs(ts[c] - int(t_us))
+                    if d < bd:
+                        best, bd = c, d
+            if best < 0 or bd > max_age_us:
+                return None
+            return AttitudeSample(ts[best], self._g[best])
+
+    def __len__(self) -> int:
+        """Samples read so far (the whole topic once :meth:`wait` returned)."""
+        with self._cond:
+            return len(self._t)
+
+    def close(self) -> None:
+        """Stop reading (the thread ends at its next message)."""
+        self._stop.set()
+
+
 def pick_sample(attitude, t_us: int, max_age_us: int) -> AttitudeSample | None:
     """The sample to use at ``t_us``: a table's nearest, or a single sample when it is recent enough."""
     if attitude is None:
@@ -138,25 +227,33 @@ def pick_sample(attitude, t_us: int, max_age_us: int) -> AttitudeSample | None:
     return attitude.nearest(t_us, max_age_us)
 
 
-def read_attitude(path, topic: str) -> AttitudeTable:
+def read_attitude(path, topic: str, background: bool = False) -> "AttitudeTable | AttitudeLoader":
     """The attitude table of a bag topic (nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped).
 
     The orientation must be gravity-aligned (an odom / map frame with +Z up; its yaw may drift).
     One clear :class:`~evperiscope.errors.InputError` when the source is not a ROS 2 bag, the topic is
-    missing or of another type, or it holds no message.
+    missing or of another type, or it holds no message. ``background=True``: an :class:`AttitudeLoader`
+    reading the topic while the run goes (the topic and its type are checked now, from the bag's
+    summary; the messages are read by its thread: reading them first took 0.66 s per 10 s of a
+    20 Mev/s bag, 70 % of the time to read its events).
     """
     p = Path(path)
     if not (p.is_dir() or p.suffix.lower() in (".mcap", ".db3")):
         raise InputError(f"--attitude-topic needs a ROS 2 bag (.mcap, .db3 or a bag folder); {p.name} is not one")
     try:
-        from ..io.ros2 import read_poses
+        from ..io.ros2 import check_topic, iter_poses, read_poses
     except ImportError as e:  # pragma: no cover - rosbags is a declared dependency
         raise InputError(f"reading the attitude topic needs the ROS 2 reader: {e}") from None
+    if background:
+        n = check_topic(p, topic)
+        if n == 0:
+            raise InputError(f"{p.name}: attitude topic {topic} holds no message")
+        return AttitudeLoader(lambda: iter_poses(p, topic), expected=n)
     ts, T = read_poses(p, topic)
     if len(ts) == 0:
         raise InputError(f"{p.name}: attitude topic {topic} holds no message")
     return AttitudeTable.from_poses(ts, T)
 
 
-__all__ = ["AttitudeSample", "AttitudeTable", "GRAVITY_WORLD", "camera_gravity", "gravity_in", "pick_sample",
+__all__ = ["AttitudeLoader", "AttitudeSample", "AttitudeTable", "GRAVITY_WORLD", "camera_gravity", "gravity_in", "pick_sample",
            "read_attitude"]

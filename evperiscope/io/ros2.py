@@ -1156,16 +1156,37 @@ def _pose_of(msgtype: str, msg):
     return msg.pose.pose  # Odometry, PoseWithCovarianceStamped
 
 
-def read_poses(path, topic: str) -> tuple[np.ndarray, np.ndarray]:
-    """Stamped poses of a topic: ``(t_us (N,) int64, T (N, 4, 4))``.
+def iter_poses(path, topic: str) -> Iterator[tuple[int, np.ndarray]]:
+    """``(t_us, T (4, 4))`` of each message of a pose topic, in the bag's order, read as it goes.
 
     Accepts PoseStamped, Odometry (its pose), PoseWithCovarianceStamped and
-    TransformStamped. ``t_us`` is the header stamp.
+    TransformStamped. ``t_us`` is the header stamp. The topic and its type are checked
+    at the first ``next()`` (one clear InputError).
     """
-    ts, Ts = [], []
     for msgtype, msg in _topic_messages(path, topic, _POSE_TYPES):
-        ts.append(_stamp_ns(msg.header) // 1000)
-        Ts.append(_T_from_pose(_pose_of(msgtype, msg)))
+        yield _stamp_ns(msg.header) // 1000, _T_from_pose(_pose_of(msgtype, msg))
+
+
+def check_topic(path, topic: str, allowed: tuple[str, ...] = _POSE_TYPES) -> int:
+    """The number of messages of ``topic`` (from the bag's summary); one clear InputError when the topic
+    is missing or of another type than ``allowed``."""
+    with Bag(path) as bag:
+        topics = {t.name: t for t in bag.topics()}
+    if topic not in topics:
+        raise InputError(f"{Path(path).name}: no topic {topic!r}; available topics: "
+                         f"{_topics_line(list(topics.values()))}")
+    mt = topics[topic].msgtype
+    if mt not in allowed:
+        raise InputError(f"{Path(path).name}: topic {topic} has type {mt!r}, expected one of {', '.join(allowed)}")
+    return int(topics[topic].count)
+
+
+def read_poses(path, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """Stamped poses of a topic: ``(t_us (N,) int64, T (N, 4, 4))`` (:func:`iter_poses`, all at once)."""
+    ts, Ts = [], []
+    for t_us, T in iter_poses(path, topic):
+        ts.append(t_us)
+        Ts.append(T)
     return np.asarray(ts, dtype=np.int64), (np.asarray(Ts) if Ts else np.zeros((0, 4, 4)))
 
 
