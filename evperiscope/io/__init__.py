@@ -5,7 +5,7 @@ mcap, rosbags) load lazily on first use of a name.
 
 Readers (all :class:`~evperiscope.io.base.EventSource`): ``open_source(path)``
 picks one by extension / magic bytes; ``McapEventSource``, ``Db3EventSource``
-(ROS 2), ``Hdf5EventSource``, ``Aedat4EventSource``, ``RawEventSource``.
+(ROS 2), ``RosbagEventSource`` (ROS 1), ``Hdf5EventSource``, ``Aedat4EventSource``, ``RawEventSource``.
 Writers: ``McapWriter``, ``Hdf5Writer`` / ``write_hdf5``, ``Aedat4Writer`` /
 ``write_aedat4``, ``RawWriter`` / ``write_raw``, ``write_tum`` / ``read_tum``.
 Conversion: ``convert(in_path, out_path, ...)``. Codecs: ``evperiscope.io.codecs``.
@@ -23,8 +23,10 @@ _LAZY = {
     "RawEventSource": "prophesee", "write_raw": "prophesee",
     "write_tum": "tum", "read_tum": "tum",
     "convert": "convert", "convert_poses": "convert", "RawWriter": "convert",
+    "RosbagEventSource": "ros1",
     "McapEventSource": "ros2", "Db3EventSource": "ros2", "McapWriter": "ros2", "read_poses": "ros2",
     "read_odometry": "ros2", "iter_images": "ros2", "read_camera_info": "ros2", "list_topics": "ros2",
+    "iter_poses": "ros2",
 }
 
 __all__ = sorted(_LAZY)
