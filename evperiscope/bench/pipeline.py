@@ -421,7 +421,7 @@ def run(args):
                          "thread; --inline generates each window just before it is timed)" % BLOCK)))
     rep.notes.append("decay kernel sections: cycle counter (%.2f GHz here) read inside the compiled kernel each "
                      "window; events pass = the scatter over the window's events, births = running sums and new "
-                     "live pixels, deaths = this window's death bucket, threshold = candidates, threshold and mask "
+                     "live pixels, deaths = this window's death bucket and bucket pushes, threshold = candidates, threshold and mask "
                      "box; read events = one compiled pass touching each stored window's x, y, t (13-byte events), "
                      "timed after ours and the baseline over the same windows: the memory floor of any decay stage "
                      "on this machine (not measured with --inline)" % (hz / 1e9))

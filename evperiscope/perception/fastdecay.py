@@ -100,8 +100,8 @@ def _cycles(typingctx):
 
 SECTIONS = ("events pass", "births", "deaths", "threshold", "kernel")
 """What :attr:`FastDecay.section_cycles` holds per window (cycle counts of the last window): the scatter
-over the events, the running sums and new live pixels, the death bucket, the threshold / candidates /
-mask box, and the whole compiled kernel."""
+over the events, the running sums and new live pixels, the death bucket and the window's bucket pushes
+(births and survivors), the threshold / candidates / mask box, and the whole compiled kernel."""
 
 
 _prefetch = _llvm_prefetch(1, 3, "prefetch ``arr[idx]`` for writing, high temporal locality (the state)")
@@ -259,33 +259,16 @@ def _scatter_raw(acc, cand, old, rrf, rri, rrw, rlist, ev, evb, t0, lut, base, w
     return nc
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _push(b, j, chunks, cnext, bhead, btail, bfill, free, meta):
-    """Append pixel ``j`` to bucket ``b`` (``meta[0]`` = number of free chunks on the ``free`` stack)."""
-    t = btail[b]
-    f = bfill[b]
-    if t < 0 or f == chunks.shape[1]:
-        m = meta[0] - 1
-        meta[0] = m
-        c = free[m]
-        cnext[c] = -1
-        if t < 0:
-            bhead[b] = c
-        else:
-            cnext[t] = c
-        btail[b] = c
-        f = 0
-        t = c
-    chunks[t, f] = j
-    bfill[b] = f + 1
-
-
 @njit(cache=True, nogil=True)
-def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_prev, cand, old, rrf, rri, rrw,
+def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, pend, above, n_above_prev, cand, old, rrf, rri, rrw,
             rlist, sums, ev, evb, t0, t1, k, t_ref, lut, base, lki, lkw, use_tab, width, height, tau_us, floor, k_std, peak_frac,
             thr_prev, margin, ring, raw_sum, prefetch, cyc):
     """One window. ``sums`` = [n, S1, S2] over live pixels in accumulator units (updated in place);
-    ``cyc`` gets the cycle counts of the window's sections (:data:`SECTIONS`).
+    ``cyc`` gets the cycle counts of the window's sections (:data:`SECTIONS`). ``pend`` (n, 2) stages the
+    window's bucket pushes (pixel, bucket), births then survivors of the death bucket, made in that order
+    after the death bucket is emptied (each bucket gets its pixels in the same order as when pushed at
+    once; one push loop: a helper call per push, with the bucket arrays as arguments, cost ~75 ns of
+    reference counting, 28x the push itself).
 
     Returns (n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full_scan).
     """
@@ -304,6 +287,7 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
     cyc[0] = c_ev - c_in
     # running sums and new live pixels, once per touched pixel (not per event); the touched pixels' peak
     amax = 0.0
+    npend = 0
     for q in range(nc):
         j = cand[q]
         a = np.float64(old[q])
@@ -317,7 +301,9 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
             d = _death_window(an, t_ref, t1, k, w_us, tau_us, floor, ring)
             if d <= k:
                 d = k + 1
-            _push(d & rmask, j, chunks, cnext, bhead, btail, bfill, free, meta)
+            pend[npend, 0] = j
+            pend[npend, 1] = d & rmask
+            npend += 1
     c_birth = _cycles()
     cyc[1] = c_birth - c_ev
     # empty this window's death bucket
@@ -347,11 +333,34 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, above, n_above_
                 d = _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring)
                 if d <= k:
                     d = k + 1
-                _push(d & rmask, j, chunks, cnext, bhead, btail, bfill, free, meta)
+                pend[npend, 0] = j
+                pend[npend, 1] = d & rmask
+                npend += 1
         nc_ = cnext[c]
         free[meta[0]] = c
         meta[0] += 1
         c = nc_
+    # the staged pushes: append pixel j to bucket b (a bucket is a list of chunks; meta[0] = free chunks)
+    nch = chunks.shape[1]
+    for q in range(npend):
+        j = pend[q, 0]
+        b = pend[q, 1]
+        t = btail[b]
+        f = bfill[b]
+        if t < 0 or f == nch:
+            m = meta[0] - 1
+            meta[0] = m
+            cn = free[m]
+            cnext[cn] = -1
+            if t < 0:
+                bhead[b] = cn
+            else:
+                cnext[t] = cn
+            btail[b] = cn
+            f = 0
+            t = cn
+        chunks[t, f] = j
+        bfill[b] = f + 1
     sums[0] = n_live
     sums[1] = s1
     sums[2] = s2
@@ -561,8 +570,8 @@ class FastDecay:
         self._block, arrs = _aligned_arrays([
             ((n,), np.float32), ((n_chunks, CHUNK), np.int32), ((n,), np.int32),
             ((n + 1,), np.int32), ((n + 1,), np.float32),  # cand / old: one spare slot (see _scatter)
-            ((n + 1,), np.int32), ((n, 2), np.float64), ((n, 2), np.int32)])
-        self.acc, self.chunks, self.above, self.cand, self.old, self.rlist, self.rrf, self._rec = arrs
+            ((n + 1,), np.int32), ((n, 2), np.float64), ((n, 2), np.int32), ((n, 2), np.int32)])
+        self.acc, self.chunks, self.above, self.cand, self.old, self.rlist, self.rrf, self._rec, self.pend = arrs
         # one 16-byte record per raw pixel for the dense scatter: (rectified index int32, weight float32)
         # then the window's time-weight sum (float64, zero between windows)
         self.rri = self.rrf.view(np.int32)
@@ -643,7 +652,7 @@ class FastDecay:
         raw = ev.shape[0] >= RAW_SUM_EVENTS_PER_PIXEL * max(self.n_live, 1000)
         pf = ev.shape[0] < PREFETCH_MAX_EVENTS_PER_PIXEL * max(self.n_live, 1000)
         out = _kernel(self.acc, self.chunks, self.cnext, self.bhead, self.btail, self.bfill, self.free,
-                      self.meta, self.above, self.n_above, self.cand, self.old, self.rrf, self.rri, self.rrw,
+                      self.meta, self.pend, self.above, self.n_above, self.cand, self.old, self.rrf, self.rri, self.rrw,
                       self.rlist, self.sums, ev, _bytes_of(ev),
                       np.int64(t0_us), np.int64(t1_us), np.int64(self.k), float(self.t_ref_us), lut, base, lki, lkw,
                       use, self.width, self.height, tau_us, float(floor), float(threshold_k), float(peak_fraction),
