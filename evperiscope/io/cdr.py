@@ -330,14 +330,20 @@ def _decode_event_array(buf, layout, out, engine: str = "numba"):
     m = n - 2  # full 16-byte records between the first and the last event
     if m:
         v = np.ndarray((m,), dtype=_REST_DTYPE, buffer=buf, offset=start + _FIRST_SIZE)
-        mid = ev[1:n - 1]
-        mid["x"] = v["x"]
-        mid["y"] = v["y"]
-        t = mid["t"]
-        np.multiply(v["sec"], 1_000_000, out=t, dtype=np.int64, casting="unsafe")
-        t += v["nsec"] // 1000
-        np.not_equal(v["p"], 0, out=mid["p"], casting="unsafe")
+        records_to_events(v, ev[1:n - 1])
     return ev, width, height, header
+
+
+def records_to_events(rec: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """Fill ``out`` (EVENT_DTYPE) from event records with fields x, y, sec, nsec, p (ROS 2 CDR or ROS 1
+    layouts): ``t = sec * 1e6 + nsec // 1000`` us, ``p`` = 1 where the polarity byte is non-zero."""
+    out["x"] = rec["x"]
+    out["y"] = rec["y"]
+    t = out["t"]
+    np.multiply(rec["sec"], 1_000_000, out=t, dtype=np.int64, casting="unsafe")
+    t += rec["nsec"] // 1000
+    np.not_equal(rec["p"], 0, out=out["p"], casting="unsafe")
+    return out
 
 
 def event_array_times_range(buf) -> tuple[int, int] | None:

@@ -50,7 +50,7 @@ from ..events import EVENT_DTYPE, clip_to_sensor, concat
 from . import cdr
 from ._stream import finish_stream, progress
 from .base import EventSource, SourceInfo, TopicInfo
-from .ros2 import _camera_from_msg, _EventDecoder, _topics_line
+from .ros2 import _camera_from_msg, _EventDecoder, _topics_line, estimate_events
 from .ros2_msgs import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type
 
 BAG_MAGIC = b"#ROSBAG V2.0\n"
@@ -106,14 +106,7 @@ def decode_event_array(buf, layout: tuple[int, int, int, int] | None = None) -> 
     """
     _, _, n, start = event_array_layout(buf) if layout is None else layout
     rec = np.frombuffer(buf, dtype=EVENT1_DTYPE, count=n, offset=start)
-    ev = np.empty(n, dtype=EVENT_DTYPE)
-    ev["x"] = rec["x"]
-    ev["y"] = rec["y"]
-    t = ev["t"]
-    np.multiply(rec["sec"], 1_000_000, out=t, dtype=np.int64, casting="unsafe")
-    t += rec["nsec"] // 1000
-    np.not_equal(rec["p"], 0, out=ev["p"], casting="unsafe")
-    return ev
+    return cdr.records_to_events(rec, np.empty(n, dtype=EVENT_DTYPE))
 
 
 def parse_event_packet(buf) -> cdr.EventPacketMsg:
@@ -761,16 +754,9 @@ class RosbagEventSource(EventSource):
             return None
         counted = head_n + tail_n
         msgs = sample["head"] + sample["tail"]
-        if sample.get("bytes_total"):  # events per byte of the sampled records x the topic's bytes (index)
-            per_byte = sum(counted) / max(sum(len(d) + _MSG_RECORD_BYTES for d in msgs), 1)
-            n_est = int(round(per_byte * sample["bytes_total"]))
-            est = (f"estimate: {sample['bytes_total'] / 1e6:.1f} MB of event messages (bag index offsets) x "
-                   f"{per_byte:.4f} events per byte ({len(counted)} sampled messages)")
-        else:
-            per_msg = sum(counted) / max(len(counted), 1)
-            n_est = int(round(per_msg * n_msgs))
-            est = (f"estimate: {n_msgs} event messages x {per_msg:.0f} events per message "
-                   f"(mean of {len(counted)} sampled messages)")
+        # the index's byte offsets count whole message records: the sampled sizes include their headers
+        n_est, est = estimate_events(counted, [len(d) + _MSG_RECORD_BYTES for d in msgs], sample.get("bytes_total"),
+                                     n_msgs, "bag index offsets")
         how = {"n_events": est,
                "time_range": f"first event of the first event messages (exact when time-sorted) .. {end_how}"}
         return t0, t1, n_est, dec.encoding, how

@@ -1021,16 +1021,8 @@ class _Ros2EventSource(EventSource):
             return None
         msgs = sample["head"] + (sample["tail"] if sample["tail"] is not sample["head"] else [])
         counted = head_n + (tail_n if sample["tail"] is not sample["head"] else [])
-        if sample.get("bytes_total"):  # MCAP: events per byte of the sampled messages x the topic's bytes
-            per_byte = sum(counted) / max(sum(len(d) for d in msgs), 1)
-            n_est = int(round(per_byte * sample["bytes_total"]))
-            est = (f"estimate: {sample['bytes_total'] / 1e6:.1f} MB of event messages (chunk index) x "
-                   f"{per_byte:.4f} events per byte ({len(counted)} sampled messages)")
-        else:
-            per_msg = sum(counted) / max(len(counted), 1)
-            n_est = int(round(per_msg * n_msgs))
-            est = (f"estimate: {n_msgs} event messages x {per_msg:.0f} events per message "
-                   f"(mean of {len(counted)} sampled messages)")
+        n_est, est = estimate_events(counted, [len(d) for d in msgs], sample.get("bytes_total"), n_msgs,
+                                     "chunk index")
         how = {"n_events": est,
                "time_range": f"first event of the first event messages (exact when time-sorted) .. {end_how}"}
         return t0, t1, n_est, how
@@ -1112,16 +1104,40 @@ def _stamp_ns(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
 
 
+def estimate_events(counted: list[int], sizes: list[int], bytes_total: int | None, n_msgs: int,
+                    index: str) -> tuple[int, str]:
+    """Events in a topic from a sample of its messages: ``(estimate, how it was made)``.
+
+    ``counted`` / ``sizes``: events and bytes of each sampled message. With the topic's byte total
+    (from the file's ``index``), events per sampled byte x those bytes; else the mean events per sampled
+    message x ``n_msgs``.
+    """
+    if bytes_total:
+        per_byte = sum(counted) / max(sum(sizes), 1)
+        return int(round(per_byte * bytes_total)), (
+            f"estimate: {bytes_total / 1e6:.1f} MB of event messages ({index}) x "
+            f"{per_byte:.4f} events per byte ({len(counted)} sampled messages)")
+    per_msg = sum(counted) / max(len(counted), 1)
+    return int(round(per_msg * n_msgs)), (f"estimate: {n_msgs} event messages x {per_msg:.0f} events per message "
+                                          f"(mean of {len(counted)} sampled messages)")
+
+
+def _checked_topic(bag, path, topic: str, allowed: tuple[str, ...]) -> TopicInfo:
+    """The bag's ``topic``; one clear InputError when it is missing or of another type than ``allowed``."""
+    topics = {t.name: t for t in bag.topics()}
+    if topic not in topics:
+        raise InputError(f"{Path(path).name}: no topic {topic!r}; available topics: "
+                         f"{_topics_line(list(topics.values()))}")
+    mt = topics[topic].msgtype
+    if mt not in allowed:
+        raise InputError(f"{Path(path).name}: topic {topic} has type {mt!r}, expected one of {', '.join(allowed)}")
+    return topics[topic]
+
+
 def _topic_messages(path, topic: str, allowed: tuple[str, ...]):
     """(msgtype, deserialised message) of one topic, checking its type."""
     with Bag(path) as bag:
-        topics = {t.name: t for t in bag.topics()}
-        if topic not in topics:
-            raise InputError(f"{Path(path).name}: no topic {topic!r}; available topics: "
-                             f"{_topics_line(list(topics.values()))}")
-        mt = topics[topic].msgtype
-        if mt not in allowed:
-            raise InputError(f"{Path(path).name}: topic {topic} has type {mt!r}, expected one of {', '.join(allowed)}")
+        _checked_topic(bag, path, topic, allowed)
         for _, msgtype, _, data in bag.messages({topic}):
             yield msgtype, _deserialize(data, msgtype)
         msg = bag.truncation_message()
@@ -1171,14 +1187,7 @@ def check_topic(path, topic: str, allowed: tuple[str, ...] = _POSE_TYPES) -> int
     """The number of messages of ``topic`` (from the bag's summary); one clear InputError when the topic
     is missing or of another type than ``allowed``."""
     with Bag(path) as bag:
-        topics = {t.name: t for t in bag.topics()}
-    if topic not in topics:
-        raise InputError(f"{Path(path).name}: no topic {topic!r}; available topics: "
-                         f"{_topics_line(list(topics.values()))}")
-    mt = topics[topic].msgtype
-    if mt not in allowed:
-        raise InputError(f"{Path(path).name}: topic {topic} has type {mt!r}, expected one of {', '.join(allowed)}")
-    return int(topics[topic].count)
+        return int(_checked_topic(bag, path, topic, allowed).count)
 
 
 def read_poses(path, topic: str) -> tuple[np.ndarray, np.ndarray]:
