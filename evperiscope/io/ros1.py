@@ -50,7 +50,7 @@ from ..events import EVENT_DTYPE, clip_to_sensor, concat
 from . import cdr
 from ._stream import finish_stream, progress
 from .base import EventSource, SourceInfo, TopicInfo
-from .ros2 import _camera_from_msg, _EventDecoder, _topics_line, estimate_events
+from .ros2 import _camera_from_msg, _EventDecoder, _topics_line, estimate_events, event_topic_type
 from .ros2_msgs import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type
 
 BAG_MAGIC = b"#ROSBAG V2.0\n"
@@ -543,16 +543,8 @@ class RosbagEventSource(EventSource):
 
     def _choose_topic(self) -> tuple[str, str]:
         """(topic, msgtype) of the event topic: ``self.topic`` checked, else the only event topic."""
-        by_name = {t.name: t for t in self.topics}
         if self.topic is not None:
-            if self.topic not in by_name:
-                raise InputError(f"{self.path.name}: no topic {self.topic!r}; available topics: "
-                                 f"{_topics_line(self.topics)}")
-            msgtype = by_name[self.topic].msgtype
-            if msgtype not in EVENT_TYPES:
-                raise InputError(f"{self.path.name}: topic {self.topic} has message type {msgtype!r}, "
-                                 f"not an event message ({', '.join(EVENT_TYPES)})")
-            return self.topic, msgtype
+            return self.topic, event_topic_type(self.path.name, self.topics, self.topic)
         cands = [t for t in self.topics if t.msgtype in EVENT_TYPES]
         if not cands:
             cut = self.truncation_message()

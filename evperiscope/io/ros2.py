@@ -676,15 +676,8 @@ class _Ros2EventSource(EventSource):
         self.topics = self.bag.topics()
         if self.strict and self.bag.truncation():
             raise InputError(self.bag.truncation_message())
-        by_name = {t.name: t for t in self.topics}
         if self.topic is not None:
-            if self.topic not in by_name:
-                raise InputError(f"{self.path.name}: no topic {self.topic!r}; available topics: "
-                                 f"{_topics_line(self.topics)}")
-            msgtype = by_name[self.topic].msgtype
-            if msgtype not in EVENT_TYPES:
-                raise InputError(f"{self.path.name}: topic {self.topic} has message type {msgtype!r}, "
-                                 f"not an event message ({', '.join(EVENT_TYPES)})")
+            msgtype = event_topic_type(self.path.name, self.topics, self.topic)
         else:
             cands = [t for t in self.topics if t.msgtype in EVENT_TYPES]
             cut = self.bag.truncation()
@@ -1102,6 +1095,19 @@ def _deserialize(data: bytes, msgtype: str):
 
 def _stamp_ns(header) -> int:
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def event_topic_type(name: str, topics: list[TopicInfo], topic: str) -> str:
+    """The message type of the event topic a user asked for (``--topic``); one clear InputError when the
+    file ``name`` has no such topic or it holds no event messages."""
+    by_name = {t.name: t for t in topics}
+    if topic not in by_name:
+        raise InputError(f"{name}: no topic {topic!r}; available topics: {_topics_line(topics)}")
+    msgtype = by_name[topic].msgtype
+    if msgtype not in EVENT_TYPES:
+        raise InputError(f"{name}: topic {topic} has message type {msgtype!r}, "
+                         f"not an event message ({', '.join(EVENT_TYPES)})")
+    return msgtype
 
 
 def estimate_events(counted: list[int], sizes: list[int], bytes_total: int | None, n_msgs: int,
