@@ -271,6 +271,10 @@ def test_bench_pipeline_reports_target_ratio_and_meets_columns(inline):
         assert srow["read events"] == pytest.approx(d["read_events_ms"], abs=1e-4)
         assert 0 < d["read_events_ms"] < d["ours"]["decay"]["median_ms"]
     # the kernel's own sections: each positive, none longer than the kernel, the kernel within the stage
+    dep, ind = rep.data["random_read_ns"]["dependent"], rep.data["random_read_ns"]["independent"]
+    assert 0 < ind < dep  # a gather overlaps its misses, a pointer chase cannot
+    mem = next(t for t in rep.tables if t.title.startswith("this machine"))
+    assert mem.rows[0][0] == pytest.approx(dep, abs=0.06)
     ds = d["decay_sections_ms"]
     assert set(ds) == {"events pass", "births", "deaths", "threshold", "kernel"}
     assert all(v > 0 for v in ds.values()) and max(v for k, v in ds.items() if k != "kernel") <= ds["kernel"]

@@ -203,6 +203,44 @@ def _read_events(ev):
     return s
 
 
+@njit(cache=True, nogil=True)
+def _chase(nxt, n):
+    j = 0
+    for _ in range(n):
+        j = nxt[j]
+    return j
+
+
+@njit(cache=True, nogil=True)
+def _gather(arr, idx):
+    s = 0
+    for i in range(idx.shape[0]):
+        s += arr[idx[i]]
+    return s
+
+
+def random_read_ns(mb: int = 16, n: int = 200_000, seed: int = 0) -> tuple[float, float]:
+    """``(dependent, independent)`` ns per random cache-line read over an ``mb`` MB array: a pointer chase
+    (each address comes from the previous read, as a miss the core cannot overlap) and a gather of the
+    same number of random lines (addresses known ahead: the misses overlap). What a scattered access to
+    the decay state costs on this machine, when it misses the caches."""
+    rng = np.random.default_rng(seed)
+    lines = (mb << 20) // 64
+    a = np.zeros(lines * 8, dtype=np.int64)
+    perm = rng.permutation(lines) * 8  # one element per 64-byte line, visited in a random cycle
+    a[perm] = np.roll(perm, -1)
+    _chase(a, 1000)
+    t0 = time.perf_counter()
+    _chase(a, n)
+    dep = (time.perf_counter() - t0) / n * 1e9
+    idx = rng.integers(0, lines, n) * 8
+    _gather(a, idx[:1000])
+    t0 = time.perf_counter()
+    _gather(a, idx)
+    ind = (time.perf_counter() - t0) / n * 1e9
+    return dep, ind
+
+
 def read_floor_ms(windows) -> list[float]:
     """Wall time (ms) of one compiled pass reading each window's events (x, y, t), window by window, from
     wherever they sit: the memory floor of the decay stage, measured on the same stored windows."""
@@ -359,11 +397,15 @@ def run(args):
                                                                       "ns/event", "rest of window cpu ms"])
     sec = rep.table("inside the decay kernel: median ms per window by section, and the memory floor",
                     ["Mev/s", *SECTIONS, "read events"])
+    dep, ind = random_read_ns()
+    mem = rep.table("this machine: a random cache-line read over 16 MB (the decay state is 17 MB)",
+                    ["dependent ns (pointer chase)", "independent ns (gather)"])
+    mem.add(round(dep, 1), round(ind, 1))
     ratio = rep.table("speed-up over the straightforward baseline (median per window, same run)",
                       ["Mev/s", "ours ms", "baseline ms", "ratio", "ours cpu ms", "baseline cpu ms", "cpu ratio",
                        "target ms", "meets (wall)", "meets (cpu)"])
     targets = {1.0: ("median", 0.4), 20.0: ("median", 0.6), 100.0: ("p95", 5.0)}
-    data = {}
+    data = {"random_read_ns": {"dependent": dep, "independent": ind}}
     for rate in args.rates:
         n = max(20, args.windows // 3) if rate >= 50 else args.windows
         ours, theirs, valid, ev_per_win, floor, cyc = _time_rate(rate, n, args.altitude, not args.no_baseline,
