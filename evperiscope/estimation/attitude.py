@@ -227,29 +227,39 @@ def pick_sample(attitude, t_us: int, max_age_us: int) -> AttitudeSample | None:
     return attitude.nearest(t_us, max_age_us)
 
 
+def _pose_reader(p: Path, topic: str):
+    """The module reading pose topics of ``p``: :mod:`evperiscope.io.ros1` for a ROS 1 bag (``.bag`` or the
+    ``#ROSBAG V`` magic), :mod:`evperiscope.io.ros2` for a ROS 2 bag (.mcap, .db3, a bag folder)."""
+    try:
+        from ..io import ros1, ros2
+    except ImportError as e:  # pragma: no cover - rosbags is a declared dependency
+        raise InputError(f"reading the attitude topic needs the ROS bag readers: {e}") from None
+    if ros1.is_ros1_bag(p):
+        return ros1
+    if p.is_dir() or p.suffix.lower() in (".mcap", ".db3"):
+        return ros2
+    raise InputError(f"--attitude-topic {topic} needs a ROS bag (.mcap, .db3, a bag folder or .bag); "
+                     f"{p.name} is not one")
+
+
 def read_attitude(path, topic: str, background: bool = False) -> "AttitudeTable | AttitudeLoader":
     """The attitude table of a bag topic (nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped).
 
-    The orientation must be gravity-aligned (an odom / map frame with +Z up; its yaw may drift).
-    One clear :class:`~evperiscope.errors.InputError` when the source is not a ROS 2 bag, the topic is
-    missing or of another type, or it holds no message. ``background=True``: an :class:`AttitudeLoader`
-    reading the topic while the run goes (the topic and its type are checked now, from the bag's
-    summary; the messages are read by its thread: reading them first took 0.66 s per 10 s of a
-    20 Mev/s bag, 70 % of the time to read its events).
+    ROS 2 (.mcap, .db3, a bag folder) and ROS 1 bags (.bag). The orientation must be gravity-aligned
+    (an odom / map frame with +Z up; its yaw may drift). One clear :class:`~evperiscope.errors.InputError`
+    when the source is not a ROS bag, the topic is missing or of another type, or it holds no message.
+    ``background=True``: an :class:`AttitudeLoader` reading the topic while the run goes (the topic and its
+    type are checked now, from the bag's summary / index; the messages are read by its thread: reading
+    them first took 0.66 s per 10 s of a 20 Mev/s bag, 70 % of the time to read its events).
     """
     p = Path(path)
-    if not (p.is_dir() or p.suffix.lower() in (".mcap", ".db3")):
-        raise InputError(f"--attitude-topic needs a ROS 2 bag (.mcap, .db3 or a bag folder); {p.name} is not one")
-    try:
-        from ..io.ros2 import check_topic, iter_poses, read_poses
-    except ImportError as e:  # pragma: no cover - rosbags is a declared dependency
-        raise InputError(f"reading the attitude topic needs the ROS 2 reader: {e}") from None
+    reader = _pose_reader(p, topic)
     if background:
-        n = check_topic(p, topic)
+        n = reader.check_topic(p, topic)
         if n == 0:
             raise InputError(f"{p.name}: attitude topic {topic} holds no message")
-        return AttitudeLoader(lambda: iter_poses(p, topic), expected=n)
-    ts, T = read_poses(p, topic)
+        return AttitudeLoader(lambda: reader.iter_poses(p, topic), expected=n)
+    ts, T = reader.read_poses(p, topic)
     if len(ts) == 0:
         raise InputError(f"{p.name}: attitude topic {topic} holds no message")
     return AttitudeTable.from_poses(ts, T)
