@@ -184,7 +184,7 @@ def gt_sidecar(path) -> Path:
 
 
 def read_ground_truth(path, topic: str = GT_TOPIC):
-    """(t_us, T) from a recording's ground-truth topic, or None when absent or unreadable.
+    """(t_us, T) from a recording's ground-truth topic (ROS 2 or ROS 1 bag), or None when absent or unreadable.
 
     For the default topic a ``FILE.gt.tum`` sidecar is read instead when it exists (the simulator writes
     both, equal to 1e-8): reading the topic decompresses every chunk of the bag (about 0.4 s per second of
@@ -200,11 +200,12 @@ def read_ground_truth(path, topic: str = GT_TOPIC):
         if ts is not None and len(ts):
             return np.asarray(ts, dtype=np.int64), np.asarray(Ts, dtype=np.float64)
     try:
-        from .io.ros2 import read_poses  # io-ros
+        from .io import ros1, ros2  # io-ros
     except ImportError:
         return None
+    reader = ros1 if ros1.is_ros1_bag(path) else ros2  # .bag (or its magic): ROS 1; else ROS 2
     try:
-        ts, Ts = read_poses(path, topic)
+        ts, Ts = reader.read_poses(path, topic)
     except Exception:  # noqa: BLE001 - absent topic or another container: no ground truth
         return None
     if ts is None or len(ts) == 0:

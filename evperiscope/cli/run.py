@@ -150,7 +150,7 @@ def main(args) -> int:
         from ..estimation.attitude import read_attitude
 
         attitude = read_attitude(args.source, args.attitude_topic, background=True)  # read while running
-    gt = read_ground_truth(args.source) if Path(args.source).suffix.lower() in (".mcap", ".db3") \
+    gt = read_ground_truth(args.source) if Path(args.source).suffix.lower() in (".mcap", ".db3", ".bag") \
         or Path(args.source).is_dir() else None
     if args.paused and not args.tune:
         raise InputError("--paused needs --tune (the panel's Resume and Single step buttons)")
