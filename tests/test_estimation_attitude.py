@@ -233,14 +233,14 @@ def test_missing_or_wrong_attitude_topic_is_one_clear_error(capsys):
     with pytest.raises(InputError, match="no topic '/uav/vio/odom'; available topics"):
         read_attitude(bag, "/uav/vio/odom")
     aedat = real_path("dvxplorer_aedat4/dvxplorer_320x240_person.aedat4")
-    with pytest.raises(InputError, match="needs a ROS 2 bag"):
+    with pytest.raises(InputError, match="needs a ROS bag"):
         read_attitude(aedat, "/uav/vio/odom")
     for src in (bag, aedat):
         rc = main(["run", str(src), "--attitude-topic", "/uav/vio/odom", "--no-progress"])
         err = capsys.readouterr().err
         lines = [ln for ln in err.splitlines() if ln.strip()]
         assert rc == 1 and len(lines) == 1 and lines[0].startswith("evperiscope run: error: "), err
-        assert "/uav/vio/odom" in lines[0] or "ROS 2 bag" in lines[0]
+        assert "/uav/vio/odom" in lines[0] or "ROS bag" in lines[0]
 
 
 def test_run_attitude_topic_on_a_simulated_bag(tmp_path, capsys):
