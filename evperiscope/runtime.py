@@ -178,7 +178,7 @@ GT_TOPIC = "/ground_truth/T_cam_body"
 
 
 def gt_sidecar(path) -> Path:
-    """``FILE.gt.tum`` beside ``FILE.mcap`` / ``FILE.db3``: the simulator writes the same T_cam_body there."""
+    """``FILE.gt.tum`` beside ``FILE.mcap`` / ``FILE.db3`` / ``FILE.bag``: the simulator writes the same T_cam_body there."""
     path = Path(path)
     return path.with_name(path.stem + ".gt.tum")
 
