@@ -202,3 +202,10 @@ def test_cli_run_with_attitude_topic_and_ground_truth(pose_bag, capsys):
     assert rc == 0, err
     assert "Traceback" not in err and "rosbag1" in err
     assert "attitude input /odom (40 messages)" in err and "ground truth found" in err, err
+    # a recorder's unindexed FILE.bag.active (a ROS 1 bag by its magic): its ground truth is found too
+    active = path.with_name("rec.bag.active")
+    active.write_bytes(path.read_bytes())
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert main(["run", str(active), "--no-progress"]) == 0
+    assert "ground truth found" in capsys.readouterr().err

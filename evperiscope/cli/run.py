@@ -150,8 +150,10 @@ def main(args) -> int:
         from ..estimation.attitude import read_attitude
 
         attitude = read_attitude(args.source, args.attitude_topic, background=True)  # read while running
-    gt = read_ground_truth(args.source) if Path(args.source).suffix.lower() in (".mcap", ".db3", ".bag") \
-        or Path(args.source).is_dir() else None
+    # a bag of any kind (by the reader that opened it: a recorder's unindexed FILE.bag.active too) may hold
+    # the ground-truth topic; other formats have none
+    is_bag = any(k in str(info.format) for k in ("mcap", "db3", "rosbag1"))
+    gt = read_ground_truth(args.source) if is_bag else None
     if args.paused and not args.tune:
         raise InputError("--paused needs --tune (the panel's Resume and Single step buttons)")
     control = RunControl(paused=args.paused)
