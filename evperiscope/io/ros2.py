@@ -470,11 +470,15 @@ class _Db3File:
             q = "SELECT data FROM messages WHERE topic_id = ? ORDER BY timestamp {0}, id {0} LIMIT ?"
             head = [bytes(r[0]) for r in con.execute(q.format("ASC"), (row[0], int(k)))]
             tail = [bytes(r[0]) for r in con.execute(q.format("DESC"), (row[0], int(k)))][::-1]
+            # the topic's bytes: sqlite keeps each blob's length in its record header (no blob is read;
+            # 1.5 ms for 517 messages), so the estimate can be per byte as for MCAP, not per message
+            total = con.execute("SELECT SUM(LENGTH(data)) FROM messages WHERE topic_id = ?", (row[0],)).fetchone()[0]
         except sqlite3.Error:
             return None
         finally:
             con.close()
-        return {"head": head, "tail": tail, "n_messages": n_msgs}
+        return {"head": head, "tail": tail, "n_messages": n_msgs, "bytes_total": int(total or 0),
+                "index": "sqlite blob lengths"}
 
     def messages(self, topics: set[str] | None, start_ns: int | None = None) -> Iterator[tuple[str, str, int, bytes]]:
         conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
@@ -1015,7 +1019,7 @@ class _Ros2EventSource(EventSource):
         msgs = sample["head"] + (sample["tail"] if sample["tail"] is not sample["head"] else [])
         counted = head_n + (tail_n if sample["tail"] is not sample["head"] else [])
         n_est, est = estimate_events(counted, [len(d) for d in msgs], sample.get("bytes_total"), n_msgs,
-                                     "chunk index")
+                                     sample.get("index", "chunk index"))
         how = {"n_events": est,
                "time_range": f"first event of the first event messages (exact when time-sorted) .. {end_how}"}
         return t0, t1, n_est, how
