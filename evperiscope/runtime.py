@@ -147,8 +147,11 @@ class RunControl:
             while self._paused and self._steps == 0 and not self._stop and self._seek is None \
                     and self._config is None:
                 self._cond.wait(timeout_s)
-            if self._stop or self._seek is not None:
-                return False  # a pending seek is handled before any (stepped) window
+            if self._stop or self._seek is not None or self._config is not None:
+                # a pending seek or config is handled before any (stepped) window: a config submitted
+                # and then a step, while paused, applies to that stepped window (it was one window late
+                # when the step arrived before the run loop woke up)
+                return False
             if self._paused:
                 if self._steps > 0:
                     self._steps -= 1

@@ -284,3 +284,15 @@ def test_warm_up_leaves_the_pipeline_alone_and_runner_warms_only_when_it_matters
         rec = Recorder()
         Runner(MemorySource(short), Pipeline(), [rec], realtime=realtime, warm=warm).run()
         assert any("warmed up" in text for _, _, text in rec.logs) == expect, (realtime, warm, rec.logs)
+
+
+def test_a_config_submitted_before_a_step_applies_to_the_stepped_window():
+    """Paused, a config then a single step arrive before the run loop wakes: wait_turn hands the config
+    over first (False), then grants the step (True), so the stepped window already uses the new config."""
+    ctl = RunControl(paused=True)
+    cfg = Config().replace(perception={"tau_ms": 15.0})
+    ctl.submit_config(cfg)
+    ctl.step_once()
+    assert ctl.wait_turn() is False
+    assert ctl.take_config() is cfg
+    assert ctl.wait_turn() is True  # the step
