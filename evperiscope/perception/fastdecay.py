@@ -267,8 +267,8 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, pend, above, n_
     ``cyc`` gets the cycle counts of the window's sections (:data:`SECTIONS`). ``pend`` (n, 2) stages the
     window's bucket pushes (pixel, bucket), births then survivors of the death bucket, made in that order
     after the death bucket is emptied (each bucket gets its pixels in the same order as when pushed at
-    once; one push loop: a helper call per push, with the bucket arrays as arguments, cost ~75 ns of
-    reference counting, 28x the push itself).
+    once; one push loop: a helper call per push, with the seven bucket arrays as arguments, measured
+    ~75 ns a call, 28x the push itself, which we take for numba's handling of the array arguments).
 
     Returns (n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full_scan).
     """
@@ -534,8 +534,8 @@ def _aligned_arrays(specs):
 
     Every page of the block is written once here: ``np.zeros`` maps a large block lazily, so otherwise
     each page faults on its first write in some later window (the candidate lists and death-bucket
-    chunks reach new pages for hundreds of windows): a few ms at construction instead of page faults in
-    the run's windows (at 100 Mev/s they were the p95 tail).
+    chunks reach new pages for hundreds of windows): about 3 ms at construction instead of page faults
+    landing in whichever window first reaches a page.
     """
     sizes = [(int(np.prod(shape)) * np.dtype(dt).itemsize + 63) // 64 * 64 for shape, dt in specs]
     block = np.zeros(sum(sizes) + HUGE_PAGE, dtype=np.uint8)
