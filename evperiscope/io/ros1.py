@@ -56,8 +56,8 @@ from ..errors import DataWarning, InputError
 from ..events import EVENT_DTYPE, clip_to_sensor, concat
 from . import cdr
 from ._stream import finish_stream, progress
-from .base import EventSource, SourceInfo, TopicInfo
-from .ros2 import (_POSE_TYPES, _camera_from_msg, _checked_topic, _EventDecoder, _pose_of, _stamp_ns, _T_from_pose,
+from .base import SourceInfo, TopicInfo
+from .ros2 import (_POSE_TYPES, BagEventSource, _camera_from_msg, _checked_topic, _EventDecoder, _pose_of, _stamp_ns, _T_from_pose,
                    _topics_line, estimate_events, event_topic_type)
 from .ros2_msgs import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type
 
@@ -510,7 +510,7 @@ def _typestore(conns):
 # ====================================================================== event source
 
 
-class RosbagEventSource(EventSource):
+class RosbagEventSource(BagEventSource):
     """Events of a ROS 1 bag (``.bag``): EventArray (dvs_msgs, prophesee_event_msgs) or EventPacket."""
 
     format = "rosbag1"
@@ -547,7 +547,7 @@ class RosbagEventSource(EventSource):
                 why = check_definition(c.msgtype, c.msgdef)
                 if why:
                     raise InputError(f"{self.path.name}: topic {self.topic} ({c.msgtype}): {why}")
-        self._first_message()
+        self._first_message(Ros1EventDecoder(self.msgtype), self._first_array_time_us)
 
     def _choose_topic(self) -> tuple[str, str]:
         """(topic, msgtype) of the event topic: ``self.topic`` checked, else the only event topic."""
@@ -565,32 +565,10 @@ class RosbagEventSource(EventSource):
                              f"{_topics_line(cands)}")
         return cands[0].name, cands[0].msgtype
 
-    def _first_message(self) -> None:
-        """Sensor size from the first event message; whether record times follow event times (seeking)."""
-        dec = Ros1EventDecoder(self.msgtype)
-        self._seekable = False
-        first = self.bag.messages({self.topic})
-        try:
-            for _, _, t_ns, data in first:
-                w, h = dec.sensor_size(data)
-                self.width, self.height = w or None, h or None
-                if self.msgtype in EVENT_ARRAY_TYPES:
-                    ev = decode_event_array(data)
-                    self._seekable = bool(ev.shape[0]) and \
-                        abs(t_ns // 1000 - int(ev["t"][0])) < self.seek_margin_us // 2
-                break
-        finally:
-            first.close()
-
-    def close(self) -> None:
-        if self.bag is not None:
-            self.bag.close()
-            self.bag = None
-
-    def _require_open(self):
-        if self.bag is None:
-            self.open()
-        return self.bag
+    @staticmethod
+    def _first_array_time_us(data) -> int | None:
+        ev = decode_event_array(data)
+        return int(ev["t"][0]) if ev.shape[0] else None
 
     def truncation_message(self) -> str | None:
         """What a cut / unindexed bag lost (None when it was read through its index); rosbags' own

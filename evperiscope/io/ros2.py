@@ -647,7 +647,48 @@ class _EventDecoder:
         return ev
 
 
-class _Ros2EventSource(EventSource):
+class BagEventSource(EventSource):
+    """What the ROS 2 and ROS 1 event readers share: the open bag handle (``self.bag``, opened on demand)
+    and, from the event topic's first message, the sensor size and whether the bag can be seeked by its
+    record times (:meth:`_first_message`)."""
+
+    bag = None
+    seek_margin_us = 0
+
+    def close(self) -> None:
+        if self.bag is not None:
+            self.bag.close()
+            self.bag = None
+
+    def _require_open(self):
+        if self.bag is None:
+            self.open()
+        return self.bag
+
+    def _first_message(self, decoder, first_event_us) -> None:
+        """``decoder.sensor_size`` of the first event message sets width / height; ``first_event_us(data)``
+        (its first event time in us, or None) against the message's record time decides ``_seekable``:
+        seek by record time only when the bag's record times follow its event times."""
+        self._seekable = False
+        first = self.bag.messages({self.topic})
+        try:
+            for _, _, rec_ns, data in first:
+                w, h = decoder.sensor_size(data)
+                self.width, self.height = w or None, h or None
+                if self.msgtype in EVENT_ARRAY_TYPES:
+                    t0 = first_event_us(data)
+                    self._seekable = t0 is not None and abs(rec_ns // 1000 - t0) < self.seek_margin_us // 2
+                break
+        finally:
+            first.close()
+
+
+def _first_array_time_us(data) -> int | None:
+    rng = cdr.event_array_times_range(data)
+    return None if rng is None else rng[0]
+
+
+class _Ros2EventSource(BagEventSource):
     """Shared implementation of the MCAP and .db3 event sources."""
 
     format = "ros2"
@@ -698,31 +739,7 @@ class _Ros2EventSource(EventSource):
             self.topic = cands[0].name
             msgtype = cands[0].msgtype
         self.msgtype = msgtype
-        dec = _EventDecoder(msgtype)
-        self._seekable = False
-        first = self.bag.messages({self.topic})
-        try:
-            for _, _, log_ns, data in first:
-                w, h = dec.sensor_size(data)
-                self.width = w or None
-                self.height = h or None
-                if msgtype in EVENT_ARRAY_TYPES:
-                    # seek by log time only when the bag's log times follow its event times
-                    rng = cdr.event_array_times_range(data)
-                    self._seekable = rng is not None and abs(log_ns // 1000 - rng[0]) < self.seek_margin_us // 2
-                break
-        finally:
-            first.close()
-
-    def close(self) -> None:
-        if self.bag is not None:
-            self.bag.close()
-            self.bag = None
-
-    def _require_open(self) -> Bag:
-        if self.bag is None:
-            self.open()
-        return self.bag
+        self._first_message(_EventDecoder(msgtype), _first_array_time_us)
 
     # ------------------------------------------------------------ streaming
     def _array_batches(self, stop_after_us: int | None = None, start_ns: int | None = None,
