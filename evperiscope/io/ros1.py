@@ -57,7 +57,7 @@ from ..events import EVENT_DTYPE, clip_to_sensor, concat
 from . import cdr
 from ._stream import finish_stream, progress
 from .base import SourceInfo, TopicInfo
-from .ros2 import (_POSE_TYPES, BagEventSource, _camera_from_msg, _checked_topic, _EventDecoder, _pose_of, _stamp_ns, _T_from_pose,
+from .ros2 import (_POSE_TYPES, BagEventSource, clip_to_sensor_if, counts_and_range, _camera_from_msg, _checked_topic, _EventDecoder, _pose_of, _stamp_ns, _T_from_pose,
                    _topics_line, estimate_events, event_topic_type)
 from .ros2_msgs import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type
 
@@ -704,16 +704,8 @@ class RosbagEventSource(BagEventSource):
         """(events inside the sensor per message, first t, last t, the decoder) of consecutive messages."""
         dec = Ros1EventDecoder(self.msgtype)
         dec.evt3_offset_us = offset_us  # an evt3 camera clock stays anchored on the first packet
-        counts, lo, hi = [], None, None
-        for data in msgs:
-            ev = dec.decode(data)
-            if self.width and self.height and ev.shape[0]:
-                ev = clip_to_sensor(ev, self.width, self.height)
-            counts.append(int(ev.shape[0]))
-            if ev.shape[0]:
-                a, b = int(ev["t"].min()), int(ev["t"].max())
-                lo = a if lo is None else min(lo, a)
-                hi = b if hi is None else max(hi, b)
+        counts, lo, hi = counts_and_range(clip_to_sensor_if(dec.decode(data), self.width, self.height)
+                                          for data in msgs)
         return counts, lo, hi, dec
 
     def _sample_range(self, sample: dict):

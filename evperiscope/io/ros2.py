@@ -683,6 +683,23 @@ class BagEventSource(EventSource):
             first.close()
 
 
+def clip_to_sensor_if(ev: np.ndarray, width: int | None, height: int | None) -> np.ndarray:
+    """``ev`` clipped to a known sensor size (unchanged when the size is not known or ``ev`` is empty)."""
+    return clip_to_sensor(ev, width, height) if width and height and ev.shape[0] else ev
+
+
+def counts_and_range(event_arrays) -> tuple[list[int], int | None, int | None]:
+    """``(events per array, earliest t, latest t)`` of sampled messages' decoded events (quick_info)."""
+    counts, lo, hi = [], None, None
+    for ev in event_arrays:
+        counts.append(int(ev.shape[0]))
+        if ev.shape[0]:
+            a, b = int(ev["t"].min()), int(ev["t"].max())
+            lo = a if lo is None else min(lo, a)
+            hi = b if hi is None else max(hi, b)
+    return counts, lo, hi
+
+
 def _first_array_time_us(data) -> int | None:
     rng = cdr.event_array_times_range(data)
     return None if rng is None else rng[0]
@@ -1004,21 +1021,14 @@ class _Ros2EventSource(BagEventSource):
             """(events per message, first t, last t, the EVT 3 clock offset used)"""
             dec = _EventDecoder(self.msgtype)  # in file order: stateful codecs see the packets in sequence
             dec.evt3_offset_us = offset_us  # an EVT 3 camera clock stays anchored on the first packet
-            counts, lo, hi = [], None, None
-            for data in msgs:
+            def events(data):
                 if arrays:  # the reader's own compiled decode + clip (no extra kernel to load)
                     layout = cdr._event_array_layout(data)
                     ev = empty_events(layout[4])
-                    ev = ev[:cdr.decode_event_array_clipped(data, layout, ev, 0, self.width, self.height)[0]]
-                else:
-                    ev = dec.decode(data)
-                    if self.width and self.height and ev.shape[0]:
-                        ev = clip_to_sensor(ev, self.width, self.height)
-                counts.append(int(ev.shape[0]))
-                if ev.shape[0]:
-                    a, b = int(ev["t"].min()), int(ev["t"].max())
-                    lo = a if lo is None else min(lo, a)
-                    hi = b if hi is None else max(hi, b)
+                    return ev[:cdr.decode_event_array_clipped(data, layout, ev, 0, self.width, self.height)[0]]
+                return clip_to_sensor_if(dec.decode(data), self.width, self.height)
+
+            counts, lo, hi = counts_and_range(events(data) for data in msgs)
             self._sample_encoding = self._sample_encoding or dec.encoding
             return counts, lo, hi, dec.evt3_offset_us
 
