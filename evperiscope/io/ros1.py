@@ -53,7 +53,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from ..errors import DataWarning, InputError
-from ..events import EVENT_DTYPE, clip_to_sensor, concat
+from ..events import EVENT_DTYPE
 from . import cdr
 from ._stream import finish_stream, progress
 from .base import SourceInfo, TopicInfo
@@ -576,45 +576,6 @@ class RosbagEventSource(BagEventSource):
         return None if self.bag is None else _truncation_message(self.path, self.bag.truncated)
 
     # ------------------------------------------------------------ streaming
-    def _raw_batches(self, start_ns: int | None, stop_after_us: int | None, bar=None) -> Iterator[np.ndarray]:
-        """Decoded, sensor-clipped events in batches of about ``batch_events`` (message order)."""
-        bag = self._require_open()
-        dec = self.decoder
-        pending: list[np.ndarray] = []
-        n_pending = oob_before = 0
-
-        def flush() -> np.ndarray:
-            nonlocal pending, n_pending
-            batch = concat(pending)
-            pending, n_pending = [], 0
-            if self.width and self.height:
-                batch = clip_to_sensor(batch, self.width, self.height, self.stats)
-            return batch
-
-        for _, msgtype, _, data in bag.messages({self.topic}, start_ns=start_ns):
-            if msgtype != self.msgtype:
-                raise InputError(f"topic {self.topic} changes message type to {msgtype!r}")
-            ev = dec.decode(data)
-            self.stats.out_of_bounds += dec.out_of_bounds - oob_before
-            oob_before = dec.out_of_bounds
-            self.n_triggers = dec.n_triggers
-            if bar is not None:
-                bar.update(ev.shape[0])
-            if ev.shape[0] == 0:
-                continue
-            pending.append(ev)
-            n_pending += ev.shape[0]
-            if n_pending >= self.batch_events:
-                batch = flush()
-                if batch.shape[0]:
-                    yield batch
-                    if stop_after_us is not None and int(batch["t"].min()) >= stop_after_us:
-                        return
-        if n_pending:
-            batch = flush()
-            if batch.shape[0]:
-                yield batch
-
     def chunks(self, t_start_us: int | None = None, t_end_us: int | None = None, _bar=None) -> Iterator[np.ndarray]:
         """Time-sorted event chunks (at most ``chunk_events`` each) of ``[t_start_us, t_end_us)``."""
         self._require_open()
@@ -624,7 +585,8 @@ class RosbagEventSource(BagEventSource):
         start_ns = None
         if t_start_us is not None and self._seekable:
             start_ns = max(0, (int(t_start_us) - self.seek_margin_us) * 1000)
-        yield from finish_stream(self._raw_batches(start_ns, stop, _bar), self, t_start_us, t_end_us)
+        batches = self._decoded_batches(stop, self.decoder, start_ns, _bar)
+        yield from finish_stream(batches, self, t_start_us, t_end_us)
         msg = self.truncation_message()
         if msg:
             if self.strict:

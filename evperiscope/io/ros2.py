@@ -682,6 +682,50 @@ class BagEventSource(EventSource):
         finally:
             first.close()
 
+    def _decoded_batches(self, stop_after_us: int | None, dec, start_ns: int | None = None,
+                         bar=None) -> Iterator[np.ndarray]:
+        """Decoded, sensor-clipped events of the event topic in batches of about ``batch_events`` (record
+        order), by ``dec.decode`` one message at a time; stops after a batch that starts at or after
+        ``stop_after_us``. ``bar``: a progress bar updated with each message's events."""
+        bag = self._require_open()
+        cap = self.batch_events
+        pending: list[np.ndarray] = []  # the codecs allocate their own arrays
+        n_pending = 0
+        oob_before = 0
+
+        def flush() -> np.ndarray | None:
+            nonlocal pending, n_pending
+            batch, n = concat(pending), n_pending
+            pending, n_pending = [], 0
+            if n == 0:
+                return None
+            if self.width and self.height:
+                batch = clip_to_sensor(batch, self.width, self.height, self.stats)
+            return batch if batch.shape[0] else None
+
+        for _, msgtype, _, data in bag.messages({self.topic}, start_ns=start_ns):
+            if msgtype != self.msgtype:
+                raise InputError(f"topic {self.topic} changes message type to {msgtype!r}")
+            ev = dec.decode(data)
+            self.stats.out_of_bounds += dec.out_of_bounds - oob_before
+            oob_before = dec.out_of_bounds
+            self.n_triggers = dec.n_triggers
+            if bar is not None:
+                bar.update(ev.shape[0])
+            if ev.shape[0] == 0:
+                continue
+            pending.append(ev)
+            n_pending += ev.shape[0]
+            if n_pending >= cap:
+                batch = flush()
+                if batch is not None:
+                    yield batch
+                    if stop_after_us is not None and int(batch["t"].min()) >= stop_after_us:
+                        return
+        batch = flush()
+        if batch is not None:
+            yield batch
+
 
 def clip_to_sensor_if(ev: np.ndarray, width: int | None, height: int | None) -> np.ndarray:
     """``ev`` clipped to a known sensor size (unchanged when the size is not known or ``ev`` is empty)."""
@@ -825,46 +869,6 @@ class _Ros2EventSource(BagEventSource):
             self.stats.out_of_bounds += oob
             if batch.shape[0]:
                 yield batch, ordered
-
-    def _decoded_batches(self, stop_after_us: int | None, dec: _EventDecoder,
-                         start_ns: int | None = None) -> Iterator[np.ndarray]:
-        """EventPacket topics: decoded, sensor-clipped events in batches of about ``batch_events`` (file order)."""
-        bag = self._require_open()
-        cap = self.batch_events
-        pending: list[np.ndarray] = []  # the codecs allocate their own arrays
-        n_pending = 0
-        oob_before = 0
-
-        def flush() -> np.ndarray | None:
-            nonlocal pending, n_pending
-            batch, n = concat(pending), n_pending
-            pending, n_pending = [], 0
-            if n == 0:
-                return None
-            if self.width and self.height:
-                batch = clip_to_sensor(batch, self.width, self.height, self.stats)
-            return batch if batch.shape[0] else None
-
-        for _, msgtype, _, data in bag.messages({self.topic}, start_ns=start_ns):
-            if msgtype != self.msgtype:
-                raise InputError(f"topic {self.topic} changes message type to {msgtype!r}")
-            ev = dec.decode(data)
-            self.stats.out_of_bounds += dec.out_of_bounds - oob_before
-            oob_before = dec.out_of_bounds
-            self.n_triggers = dec.n_triggers
-            if ev.shape[0] == 0:
-                continue
-            pending.append(ev)
-            n_pending += ev.shape[0]
-            if n_pending >= cap:
-                batch = flush()
-                if batch is not None:
-                    yield batch
-                    if stop_after_us is not None and int(batch["t"].min()) >= stop_after_us:
-                        return
-        batch = flush()
-        if batch is not None:
-            yield batch
 
     def chunks(self, t_start_us: int | None = None, t_end_us: int | None = None) -> Iterator[np.ndarray]:
         """Time-sorted event chunks (at most ``chunk_events`` each) of ``[t_start_us, t_end_us)``."""
