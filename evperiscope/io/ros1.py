@@ -57,8 +57,9 @@ from ..events import EVENT_DTYPE
 from . import cdr
 from ._stream import finish_stream, progress
 from .base import SourceInfo, TopicInfo
-from .ros2 import (_POSE_TYPES, BagEventSource, clip_to_sensor_if, counts_and_range, _camera_from_msg, _checked_topic, _EventDecoder, _pose_of, _stamp_ns, _T_from_pose,
-                   _topics_line, estimate_events, event_topic_type)
+from .ros2 import (_POSE_TYPES, BagEventSource, _camera_from_msg, _checked_topic, _EventDecoder, _pose_of,
+                   _stamp_ns, _T_from_pose, _topics_line, clip_to_sensor_if, collect_poses, counts_and_range,
+                   estimate_events, event_topic_type)
 from .ros2_msgs import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type
 
 BAG_MAGIC = b"#ROSBAG V2.0\n"
@@ -813,11 +814,7 @@ def check_topic(path, topic: str, allowed: tuple[str, ...] = _POSE_TYPES) -> int
 
 def read_poses(path, topic: str) -> tuple[np.ndarray, np.ndarray]:
     """Stamped poses of a ROS 1 topic: ``(t_us (N,) int64, T (N, 4, 4))`` (:func:`iter_poses`, all at once)."""
-    ts, Ts = [], []
-    for t_us, T in iter_poses(path, topic):
-        ts.append(t_us)
-        Ts.append(T)
-    return np.asarray(ts, dtype=np.int64), (np.asarray(Ts) if Ts else np.zeros((0, 4, 4)))
+    return collect_poses(iter_poses(path, topic))
 
 
 __all__ = ["RosbagEventSource", "Ros1EventDecoder", "decode_event_array", "event_array_layout",

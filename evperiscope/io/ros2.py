@@ -1231,13 +1231,18 @@ def check_topic(path, topic: str, allowed: tuple[str, ...] = _POSE_TYPES) -> int
         return int(_checked_topic(bag, path, topic, allowed).count)
 
 
-def read_poses(path, topic: str) -> tuple[np.ndarray, np.ndarray]:
-    """Stamped poses of a topic: ``(t_us (N,) int64, T (N, 4, 4))`` (:func:`iter_poses`, all at once)."""
+def collect_poses(poses) -> tuple[np.ndarray, np.ndarray]:
+    """``(t_us (N,) int64, T (N, 4, 4))`` of an iterator of ``(t_us, T)`` (a pose topic all at once)."""
     ts, Ts = [], []
-    for t_us, T in iter_poses(path, topic):
+    for t_us, T in poses:
         ts.append(t_us)
         Ts.append(T)
     return np.asarray(ts, dtype=np.int64), (np.asarray(Ts) if Ts else np.zeros((0, 4, 4)))
+
+
+def read_poses(path, topic: str) -> tuple[np.ndarray, np.ndarray]:
+    """Stamped poses of a topic: ``(t_us (N,) int64, T (N, 4, 4))`` (:func:`iter_poses`, all at once)."""
+    return collect_poses(iter_poses(path, topic))
 
 
 def read_odometry(path, topic: str) -> dict:
