@@ -59,7 +59,7 @@ from ._stream import finish_stream, progress
 from .base import SourceInfo, TopicInfo
 from .ros2 import (_POSE_TYPES, BagEventSource, _camera_from_msg, _checked_topic, _EventDecoder, _pose_of,
                    _stamp_ns, _T_from_pose, _topics_line, clip_to_sensor_if, collect_poses, counts_and_range,
-                   estimate_events, event_topic_type)
+                   estimate_events, event_topic_type, rosbags_messages)
 from .ros2_msgs import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type
 
 BAG_MAGIC = b"#ROSBAG V2.0\n"
@@ -402,21 +402,7 @@ class _IndexedBag:
 
     def messages(self, topics: set[str] | None, start_ns: int | None = None) -> Iterator[tuple[str, str, int, bytes]]:
         """(topic, msgtype, record time ns, serialized bytes) in record-time order (rosbags' index)."""
-        conns = self._connections(topics)
-        if not conns:
-            return
-        it = self._reader.messages(connections=conns, start=start_ns)
-        n = 0
-        while True:
-            try:
-                conn, t_ns, raw = next(it)
-            except StopIteration:
-                return
-            except Exception as exc:  # noqa: BLE001 - rosbags / decompressors raise many kinds on damaged data
-                raise InputError(f"{self._reader.path.name}: ROS 1 bag unreadable after {n} messages "
-                                 f"({str(exc).splitlines()[0] if str(exc) else type(exc).__name__})") from None
-            n += 1
-            yield conn.topic, normalize_type(conn.msgtype), int(t_ns), raw
+        yield from rosbags_messages(self._reader, topics, start_ns, f"{self._reader.path.name}: ROS 1 bag")
 
     def samples(self, topic: str, k: int = 20) -> dict | None:
         """The first and last ``k`` messages of ``topic`` (by record time) and its message count, through

@@ -433,6 +433,28 @@ class _McapFile:
         return gen()
 
 
+def rosbags_messages(reader, topics: set[str] | None, start_ns: int | None,
+                     what: str) -> Iterator[tuple[str, str, int, bytes]]:
+    """(topic, msgtype, record time ns, serialized bytes) of a rosbags reader (ROS 2 sqlite or ROS 1),
+    from ``start_ns``; an error of the reader on damaged data is one InputError naming ``what``."""
+    conns = [c for c in reader.connections if topics is None or c.topic in topics]
+    if not conns:
+        return
+    kw = {} if start_ns is None else {"start": max(0, int(start_ns))}
+    it = reader.messages(connections=conns, **kw)
+    n = 0
+    while True:
+        try:
+            conn, t_ns, raw = next(it)
+        except StopIteration:
+            return
+        except Exception as exc:  # noqa: BLE001 - apsw / sqlite / decompressors raise many kinds on damaged data
+            why = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise InputError(f"{what} unreadable after {n} messages ({why})") from None
+        n += 1
+        yield conn.topic, normalize_type(conn.msgtype), int(t_ns), raw
+
+
 class _Db3File:
     """Access to one ROS 2 sqlite3 storage file through rosbags."""
 
@@ -481,22 +503,7 @@ class _Db3File:
                 "index": "sqlite blob lengths"}
 
     def messages(self, topics: set[str] | None, start_ns: int | None = None) -> Iterator[tuple[str, str, int, bytes]]:
-        conns = [c for c in self._reader.connections if topics is None or c.topic in topics]
-        if not conns:
-            return
-        kw = {} if start_ns is None else {"start": max(0, int(start_ns))}
-        it = self._reader.messages(connections=conns, **kw)
-        n = 0
-        while True:
-            try:
-                conn, t_ns, raw = next(it)
-            except StopIteration:
-                return
-            except Exception as exc:  # noqa: BLE001 - apsw/sqlite errors on a damaged file
-                raise InputError(f"{self.path.name}: sqlite3 bag unreadable after {n} messages "
-                                 f"({str(exc).splitlines()[0]})") from None
-            n += 1
-            yield conn.topic, normalize_type(conn.msgtype), int(t_ns), raw
+        yield from rosbags_messages(self._reader, topics, start_ns, f"{self.path.name}: sqlite3 bag")
 
     def close(self) -> None:
         try:
