@@ -1,8 +1,10 @@
 """Shared plumbing of ``eval`` and ``bench``: one sub-command per section module.
 
-A section module (``evperiscope.eval.pose``, ``evperiscope.bench.io``, ...)
-exposes ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) ->
-Report``. Every section takes ``--json``.
+A section's command-line module ``evperiscope.cli.<command>_<name>`` (e.g.
+``cli/eval_pose.py``) exposes ``HELP`` (one line), ``add_arguments(parser)``
+and ``run(args) -> Report``, calling the library's typed function
+(``evperiscope.eval.pose``...). A section without such a module is loaded from
+the library package itself. Every section takes ``--json``.
 """
 
 from __future__ import annotations
@@ -11,15 +13,22 @@ import argparse
 import importlib
 
 
-def load_sections(package: str, names: list[str]) -> dict[str, object]:
+def _import_optional(module: str):
+    try:
+        return importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name == module:
+            return None
+        raise
+
+
+def load_sections(package: str, names: list[str], command: str | None = None) -> dict[str, object]:
     mods = {}
     for name in names:
-        try:
-            mods[name] = importlib.import_module(f"{package}.{name}")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"{package}.{name}":
-                continue
-            raise
+        mod = _import_optional(f"{__package__}.{command}_{name}") if command else None
+        mod = mod if mod is not None else _import_optional(f"{package}.{name}")
+        if mod is not None:
+            mods[name] = mod
     return mods
 
 
@@ -29,7 +38,7 @@ def register_sectioned(sub, command: str, package: str, names: list[str], help_:
     p = sub.add_parser(command, help=help_, description=help_)
     p.add_argument("--json", action="store_true", help="print a machine-readable JSON result on stdout")
     secs = p.add_subparsers(dest="section", metavar="SECTION")
-    mods = load_sections(package, names)
+    mods = load_sections(package, names, command)
     for name, mod in mods.items():
         sp = secs.add_parser(name, help=mod.HELP, description=mod.HELP)
         sp.add_argument("--json", action="store_true", default=argparse.SUPPRESS,
