@@ -12,24 +12,38 @@ the time range without a scan, the event count an estimate marked as such.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import inspect
 import json
 import sys
 import warnings
 
+QUICK = """\
+what --quick reads, per format (the time range is exact for a time-sorted stream):
+  MCAP      the statistics and chunk index: message counts, first / last event messages, events per byte
+  .db3      the sqlite index and blob lengths (the blobs are not read)
+  ROS 1     the bag index, and the first / last event messages by record time
+  HDF5      the datasets' row count and their first / last 4096 rows
+  AEDAT4    the file data table at the end of the file (packet time ranges and element counts)
+  RAW       the header, the first 1 MiB and the last 64 KiB
+A file without a usable summary (a cut MCAP, RAW or ROS 1 bag, an AEDAT4 without its table) is counted
+as usual. Warnings (truncation, dropped or re-sorted events) go to stderr; --strict makes them an error.
+"""
+
 
 def register(sub) -> None:
     p = sub.add_parser("info", help="summarize a recording (topics, counts, time range, sensor size)",
                        description="Topics, message types and counts, the number of events (ON / OFF, "
-                                   "triggers apart), time range, sensor size and event rate of a recording.")
+                                   "triggers apart), time range, sensor size and event rate of a recording.",
+                       epilog=QUICK, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", help="recording: .mcap, .db3 (or bag folder), .bag (ROS 1), .h5, .aedat4, .raw")
     p.add_argument("--topic", help="event topic / stream (default: the only one)")
     p.add_argument("--strict", action="store_true", help="treat truncation and other data warnings as errors")
     p.add_argument("--json", action="store_true", help="print a machine-readable JSON object on stdout")
     p.add_argument("--quick", action="store_true",
-                   help="summary only (MCAP / .db3 / ROS 1 .bag): time range and message counts without counting every event "
-                        "(event count estimated); other formats are counted as usual")
+                   help="summary only, without counting every event: the event count is an estimate "
+                        "marked 'about' (see below)")
     p.add_argument("--progress", action="store_true", default=None,
                    help="show a progress bar on stderr (default: only on a terminal)")
     p.set_defaults(func=run)

@@ -6,15 +6,30 @@ while and save the decay image of the events: the README's figures).
 
 from __future__ import annotations
 
+import argparse
 import json
 import sys
+
+TOPICS = """\
+topics of a simulated recording:
+  /dvs/events                 dv_ros2_msgs/msg/EventArray, packets of 1-4 ms (not aligned with the 5 ms windows)
+  /dvs/camera_info            the camera calibration (equidistant for fisheye), once a second
+  /ground_truth/T_cam_body    the true UAV pose in the camera frame, 200 Hz; also /ground_truth/uav, /ground_truth/ugv
+                              (and /ground_truth/intruder) in the world frame; the same truth goes to FILE.gt.tum
+  /uav/vio/odom, /uav/gps/pose  the UAV's drifting VIO (30 Hz, with latency) and metre-level GPS (10 Hz)
+  /uav/depth/image, /ugv/camera/image  depth (32FC1, 30 Hz) and grey images (10 Hz) with their camera_info,
+                              when the scenario has a world (orchard, foliage)
+  /cmd/velocity               the setpoints the UAV received
+The clock starts at 1,700,000,000 s; the same seed gives the same recording, byte for byte.
+"""
 
 
 def register(sub) -> None:
     p = sub.add_parser("simulate", help="simulate a scenario to an MCAP recording (events, truth, VIO, depth, GPS)",
                        description="Simulate a scenario to an MCAP recording written exactly like a real bag: "
                                    "DVXplorer-like events on raw pixels, camera info, ground truth T_cam_body "
-                                   "(plus FILE.gt.tum), VIO odometry, GPS and depth images.")
+                                   "(plus FILE.gt.tum), VIO odometry, GPS and depth images.",
+                       epilog=TOPICS, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", nargs="?", help="scenario name (see --list)")
     p.add_argument("--out", help="output .mcap file")
     p.add_argument("--duration", type=float, default=None, help="seconds to simulate (default: the scenario's)")
