@@ -24,7 +24,7 @@ from pathlib import Path
 
 SAMPLES = ["hover-2m_0.2s.mcap", "hover-6m_0.6s.mcap"]
 SIMULATED = {"hover-0.5m": 0.4, "hover-2m": 1.0, "hover-6m": 1.0}
-TIMING_KEY = re.compile(r"(wall|_ms$|median_ms|realtime|elapsed|per_s|_s_per|duration_wall|warm)")
+TIMING_KEY = re.compile(r"(wall|_ms$|median_ms|realtime|elapsed|per_s|_s_per|duration_wall|warm|ms/win)")
 RUN_FLAGS = ["--no-progress", "--image-every", "10"]
 
 
@@ -62,6 +62,11 @@ def rrd_manifest(path: Path) -> dict[str, int]:
 
 
 def _strip_timing(obj):
+    """``obj`` less its wall-clock fields: timing keys, and timing columns of printed tables."""
+    if isinstance(obj, dict) and isinstance(obj.get("columns"), list) and isinstance(obj.get("rows"), list):
+        keep = [i for i, c in enumerate(obj["columns"]) if not TIMING_KEY.search(str(c))]
+        obj = dict(obj, columns=[obj["columns"][i] for i in keep],
+                   rows=[[r[i] for i in keep] if isinstance(r, list) else r for r in obj["rows"]])
     if isinstance(obj, dict):
         return {k: _strip_timing(v) for k, v in obj.items() if not TIMING_KEY.search(str(k))}
     if isinstance(obj, list):
@@ -107,8 +112,8 @@ def record(out: Path, repo: Path) -> dict:
 
 
 def compare(a: Path, b: Path) -> list[str]:
-    ma = json.loads((a / "manifest.json").read_text())
-    mb = json.loads((b / "manifest.json").read_text())
+    ma = _strip_timing(json.loads((a / "manifest.json").read_text()))
+    mb = _strip_timing(json.loads((b / "manifest.json").read_text()))
     diffs = []
     for key in sorted(set(ma) | set(mb)):
         va, vb = ma.get(key), mb.get(key)
