@@ -72,7 +72,7 @@ def _strip_timing(obj):
     if isinstance(obj, list):
         return [_strip_timing(v) for v in obj]
     if isinstance(obj, float):
-        return round(obj, 9)
+        return round(obj, 9) if obj == obj else "nan"  # NaN != NaN would differ from itself
     return obj
 
 
