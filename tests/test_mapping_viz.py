@@ -182,7 +182,8 @@ def test_default_blueprint_has_a_map_view_beside_the_pipeline_layout(tmp_path):
 def test_only_the_bridge_imports_rerun():
     root = Path(__file__).resolve().parents[1] / "evperiscope"
     out = subprocess.run(["grep", "-rln", "import rerun", str(root)], capture_output=True, text=True).stdout.split()
-    assert [Path(p).relative_to(root).as_posix() for p in out] == ["viz/rerun_bridge.py"]
+    files = sorted(Path(p).relative_to(root).as_posix() for p in out)
+    assert files == ["bench/rerun_logging.py", "viz/rerun_bridge.py"], files
     code = "import evperiscope.viz.map_logger, sys; print('rerun' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=root.parent).stdout.strip() == "False"

@@ -237,7 +237,8 @@ def run(args):
         tmp = Path(d)
         make_source, gt, cam, label = _source_factory(args, tmp, notes)
         try:
-            from ..viz.rerun_bridge import RerunObserver, measure_image_logging, measure_series_logging
+            from ..viz.rerun_bridge import RerunObserver
+            from .rerun_logging import measure_image_logging, measure_series_logging
         except ImportError as exc:
             notes.append(f"rerun is not importable ({exc}); nothing to measure")
             return rep
