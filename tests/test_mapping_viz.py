@@ -183,7 +183,7 @@ def test_only_the_bridge_imports_rerun():
     root = Path(__file__).resolve().parents[1] / "evperiscope"
     out = subprocess.run(["grep", "-rln", "import rerun", str(root)], capture_output=True, text=True).stdout.split()
     files = sorted(Path(p).relative_to(root).as_posix() for p in out)
-    assert files == ["bench/rerun_logging.py", "viz/rerun_bridge.py"], files
+    assert files and all(f.startswith("viz/rerun_bridge/") or f == "bench/rerun_logging.py" for f in files), files
     code = "import evperiscope.viz.map_logger, sys; print('rerun' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           cwd=root.parent).stdout.strip() == "False"

@@ -29,7 +29,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/io/ros2.py messages",
         "evperiscope/pipeline.py step",
         "evperiscope/sim/simulator.py __init__",
-        "evperiscope/viz/rerun_bridge.py _on_window",
     },
     "import circles": {
         "evperiscope.io.base <-> evperiscope.io.live",
@@ -72,7 +71,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/sim/dynamics.py",
         "evperiscope/sim/sensor_model.py",
         "evperiscope/sim/simulator.py",
-        "evperiscope/viz/rerun_bridge.py",
     },
 }
 

@@ -131,7 +131,7 @@ def test_mask_box_png_is_the_dense_masks_png_byte_for_byte():
 
 def test_yaw_arrow_projection_matches_the_camera_model():
     from evperiscope.camera import default_camera
-    from evperiscope.viz.rerun_bridge import _project_rectified2
+    from evperiscope.viz.rerun_bridge.shapes import _project_rectified2
 
     cam = default_camera()
     pts = np.random.default_rng(2).normal(size=(50, 3)) * [0.5, 0.5, 0.3] + [0, 0, 1.5]

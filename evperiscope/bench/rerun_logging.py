@@ -7,7 +7,7 @@ import time
 import numpy as np
 import rerun as rr
 
-from ..viz.rerun_bridge import _time_index
+from ..viz.rerun_bridge.columns import time_index
 
 
 def measure_series_logging(n: int = 2000) -> dict[str, float]:
@@ -22,7 +22,7 @@ def measure_series_logging(n: int = 2000) -> dict[str, float]:
         rec.set_time("window", sequence=i)
         rec.log("series/a", rr.Scalars(vals[i]))
     t1 = time.perf_counter()
-    rec.send_columns("series/b", indexes=[_time_index(t_us, True), rr.TimeColumn("window", sequence=np.arange(n))],
+    rec.send_columns("series/b", indexes=[time_index(t_us, True), rr.TimeColumn("window", sequence=np.arange(n))],
                      columns=rr.Scalars.columns(scalars=vals))
     t2 = time.perf_counter()
     rec.flush()
@@ -37,7 +37,7 @@ def measure_image_logging(n: int = 300) -> dict[str, float]:
     blob = rng.integers(0, 256, 16_000, dtype=np.uint8).tobytes()
     pts = rng.random((n, 4, 2)) * 100
     t_us = 1_700_000_000_000_000 + np.arange(n, dtype=np.int64) * 5000
-    idx = [_time_index(t_us, True), rr.TimeColumn("window", sequence=np.arange(n))]
+    idx = [time_index(t_us, True), rr.TimeColumn("window", sequence=np.arange(n))]
     out = {}
     t0 = time.perf_counter()
     for i in range(n):
