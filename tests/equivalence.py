@@ -2,6 +2,7 @@
 
     python tests/equivalence.py record OUT_DIR [--repo PATH]   # run the list, write OUT_DIR/manifest.json
     python tests/equivalence.py compare A_DIR B_DIR            # exit 1 and list what differs
+    python tests/equivalence.py speed BEFORE_REPO [--repo PATH] # bench pipeline / viz of both, interleaved
 
 The list: ``demo``; ``run`` on the two sample recordings and on simulated hover-0.5m / 2m / 6m (TUM and
 centroid CSV exports, ``.rrd``); ``fly hover-2m`` (summary and ``.rrd``); ``eval pose`` at two altitudes.
@@ -128,6 +129,40 @@ def compare(a: Path, b: Path) -> list[str]:
     return diffs
 
 
+SPEED_FIGURES = {
+    ("pipeline", "1 Mev/s total ms"): ("1", "ours", "total", "median_ms"),
+    ("pipeline", "20 Mev/s total ms"): ("20", "ours", "total", "median_ms"),
+    ("pipeline", "20 Mev/s cpu ms"): ("20", "ours", "cpu", "median_ms"),
+    ("viz", "pipeline alone s"): ("pipeline_s",),
+    ("viz", "full-rate logging s"): ("full_rate_s",),
+    ("viz", "decimated logging s"): ("decimated_s",),
+}
+BENCH_ARGS = {"pipeline": ["--windows", "100", "--rates", "1", "20", "--no-baseline"],
+              "viz": ["--duration", "1", "--map-frames", "0"]}
+
+
+def speed(before: Path, after: Path, rounds: int) -> list[str]:
+    """``bench pipeline`` and ``bench viz`` of two checkouts, alternated ``rounds`` times: medians, ratios."""
+    got: dict[tuple[str, str, str], list[float]] = {}
+    for r in range(rounds):
+        order = [("before", before), ("after", after)][:: 1 if r % 2 == 0 else -1]
+        for label, repo in order:
+            for section, args in BENCH_ARGS.items():
+                data = json.loads(_cli(repo, ["bench", section, "--json", *args], repo))["data"]
+                for (sec, name), path in SPEED_FIGURES.items():
+                    if sec == section:
+                        v = data
+                        for k in path:
+                            v = v[k]
+                        got.setdefault((label, sec, name), []).append(float(v))
+    lines = [f"{'bench':<9}{'figure':<24}{'before':>10}{'after':>10}{'after/before':>14}"]
+    for sec, name in SPEED_FIGURES:
+        b = sorted(got[("before", sec, name)])[rounds // 2]
+        a = sorted(got[("after", sec, name)])[rounds // 2]
+        lines.append(f"{sec:<9}{name:<24}{b:>10.3f}{a:>10.3f}{a / b:>14.2f}")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -137,7 +172,14 @@ def main(argv: list[str] | None = None) -> int:
     c = sub.add_parser("compare")
     c.add_argument("a", type=Path)
     c.add_argument("b", type=Path)
+    sp = sub.add_parser("speed")
+    sp.add_argument("before", type=Path, help="checkout before the change")
+    sp.add_argument("--repo", type=Path, default=Path.cwd(), help="checkout after (default: the current directory)")
+    sp.add_argument("--rounds", type=int, default=3, help="alternated runs of each (median kept; default 3)")
     args = ap.parse_args(argv)
+    if args.cmd == "speed":
+        print("\n".join(speed(args.before.resolve(), args.repo.resolve(), args.rounds)))
+        return 0
     if args.cmd == "record":
         man = record(args.out.resolve(), args.repo.resolve())
         print(f"recorded {len(man)} outputs in {args.out / 'manifest.json'}")
