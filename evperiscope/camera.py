@@ -324,3 +324,33 @@ def write_opencv_xml(cam: CameraModel, path: str | Path, node_name: str = "DVXpl
     fs.endWriteStruct()
     fs.write("use_fisheye_model", 1 if cam.model == "fisheye" else 0)
     fs.release()
+
+
+_RAY_CACHE: dict = {}
+
+
+def camera_rays(cam) -> np.ndarray:
+    """Per-pixel ray directions (H*W, 3) in the camera frame, scaled so that z = 1 (row-major)."""
+    key = (id(cam), cam.width, cam.height, tuple(cam.K.ravel()), tuple(cam.D.ravel()), cam.model)
+    hit = _RAY_CACHE.get(key)
+    if hit is not None:
+        return hit
+    vv, uu = np.mgrid[0:cam.height, 0:cam.width]
+    uv = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64)
+    if not cam.is_distorted:
+        xn = (uv[:, 0] - cam.cx - cam.K[0, 1] * (uv[:, 1] - cam.cy) / cam.fy) / cam.fx
+        yn = (uv[:, 1] - cam.cy) / cam.fy
+    else:
+        import cv2
+
+        if cam.model == "fisheye":
+            n = cv2.fisheye.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.D.reshape(4, 1))
+        else:
+            n = cv2.undistortPoints(uv.reshape(-1, 1, 2), cam.K, cam.D)
+        xn, yn = n.reshape(-1, 2).T
+    rays = np.stack([xn, yn, np.ones_like(xn)], axis=1)
+    rays.setflags(write=False)
+    if len(_RAY_CACHE) > 16:
+        _RAY_CACHE.clear()
+    _RAY_CACHE[key] = rays
+    return rays

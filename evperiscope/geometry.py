@@ -191,3 +191,32 @@ def pose_from_T(T: np.ndarray) -> np.ndarray:
 
 def T_from_pose(x, y, z, roll, pitch, yaw) -> np.ndarray:
     return make_T(rot_from_euler_zyx(roll, pitch, yaw), (x, y, z))
+
+
+# ---------------------------------------------------------------- trajectory alignment
+
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = False) -> tuple[np.ndarray, np.ndarray, float]:
+    """(R, t, s) minimising sum |dst - (s R src + t)|^2 (Umeyama 1991). src, dst: (N, d)."""
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    mu_s, mu_d = src.mean(axis=0), dst.mean(axis=0)
+    a, b = src - mu_s, dst - mu_d
+    cov = b.T @ a / src.shape[0]
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(src.shape[1])
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[-1, -1] = -1
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / (a * a).sum(axis=1).mean()) if with_scale else 1.0
+    t = mu_d - s * R @ mu_s
+    return R, t, s
+
+
+def ate_rmse(est_xyz: np.ndarray, ref_xyz: np.ndarray, align: bool = True) -> tuple[float, np.ndarray]:
+    """Absolute trajectory error RMSE (m) of matched positions, and the aligned estimate."""
+    est = np.asarray(est_xyz, dtype=np.float64)
+    ref = np.asarray(ref_xyz, dtype=np.float64)
+    if align:
+        R, t, _ = umeyama(est, ref)
+        est = est @ R.T + t
+    return float(np.sqrt(np.mean(np.sum((est - ref) ** 2, axis=1)))), est

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from evperiscope.geometry import T_from_pose, euler_zyx_from_rot, make_T, rot_z
-from evperiscope.mapping.localization import ate_rmse, umeyama
-from evperiscope.mapping.periscope import (T_UGV_EVCAM, EstimateNoise, RelPoseFuser, TrackingMotion, VioDrift,
+from evperiscope.geometry import T_from_pose, ate_rmse, euler_zyx_from_rot, make_T, rot_z, umeyama
+from evperiscope.mapping.periscope import (EstimateNoise, RelPoseFuser, TrackingMotion, VioDrift,
                                            registration_pose, ugv_from_uav)
 from evperiscope.mapping.ugv import UgvCommand, Unicycle
+from evperiscope.rig import T_UGV_EVCAM
 from evperiscope.sim.world import World
 from evperiscope.sim.world_sensors import UgvGps
 

@@ -7,8 +7,9 @@ from evperiscope.errors import ConfigError, InputError
 from evperiscope.geometry import make_T
 from evperiscope.mapping.grid2d import Grid2D, GridConfig
 from evperiscope.mapping.occupancy import MapConfig, VoxelMap
+from evperiscope.rig import R_FLU_CV
 from evperiscope.sim.world import Tree, World, render_depth
-from evperiscope.sim.world_sensors import R_FLU_CV, pinhole
+from evperiscope.sim.world_sensors import pinhole
 
 
 def _wall_points(x_m: float, step: float = 0.02, half_m: float = 0.5):

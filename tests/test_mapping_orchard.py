@@ -13,8 +13,9 @@ from evperiscope.errors import InputError
 from evperiscope.eval.mapping import VoxelSet, lidar_label, run_orchard, solid_sdf
 from evperiscope.geometry import make_T
 from evperiscope.mapping.occupancy import MapConfig, VoxelMap, depth_points
+from evperiscope.rig import forward_camera_pose
 from evperiscope.sim.world import GrassPatch, Tree, World, orchard_world, render_depth
-from evperiscope.sim.world_sensors import forward_camera_pose, pinhole
+from evperiscope.sim.world_sensors import pinhole
 
 # ---------------------------------------------------------------- foliage must stay byte-identical
 

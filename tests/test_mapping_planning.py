@@ -162,7 +162,8 @@ def test_navigator_drives_around_a_mapped_trunk():
     from evperiscope.geometry import make_T
     from evperiscope.mapping.navigator import Navigator
     from evperiscope.sim.world import Tree, World, render_depth
-    from evperiscope.sim.world_sensors import R_FLU_CV, pinhole
+    from evperiscope.rig import R_FLU_CV
+    from evperiscope.sim.world_sensors import pinhole
 
     world = World(trees=(Tree(4.0, 0.0, trunk_radius_m=0.25, trunk_height_m=3.0, crown_center_z_m=9.0,
                               crown_radius_m=0.3, crown_half_height_m=0.3),))

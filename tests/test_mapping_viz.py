@@ -113,7 +113,8 @@ def test_map_tiles_in_the_rrd_incremental_and_coloured_by_height(tmp_path):
 def test_navigation_feed_records_map_frustum_plans_and_pose(tmp_path):
     from evperiscope.geometry import make_T
     from evperiscope.mapping.tracker import Trajectory
-    from evperiscope.sim.world_sensors import T_BODY_DEPTHCAM, uav_depth_camera
+    from evperiscope.rig import T_BODY_DEPTHCAM
+    from evperiscope.sim.world_sensors import uav_depth_camera
 
     m = VoxelMap((0.0, 0.0, -0.2), (6.0, 6.0, 2.0))
     cam = uav_depth_camera()

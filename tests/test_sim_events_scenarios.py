@@ -5,8 +5,9 @@ import pytest
 
 from evperiscope.errors import InputError
 from evperiscope.messages import VelocityCommand
+from evperiscope.rig import CAM_HEIGHT_M
 from evperiscope.sim.scenarios import ScriptedPilot, get_scenario, list_scenarios
-from evperiscope.sim.simulator import CAM_HEIGHT_M, Simulator
+from evperiscope.sim.simulator import Simulator
 
 
 def test_list_has_every_required_scenario():

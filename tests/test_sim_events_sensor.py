@@ -159,7 +159,7 @@ def test_led_pwm_splits_intervals():
 
 def test_rotor_overrides_cover_the_projected_disc():
     from evperiscope.camera import default_camera
-    from evperiscope.sim.world import camera_rays
+    from evperiscope.camera import camera_rays
 
     cam = default_camera()
     rays = np.asarray(camera_rays(cam), dtype=np.float64)

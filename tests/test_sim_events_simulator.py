@@ -6,11 +6,10 @@ import sys
 import numpy as np
 import pytest
 
-from evperiscope.camera import CameraModel
+from evperiscope.camera import CameraModel, camera_rays
 from evperiscope.geometry import QuadGeometry
 from evperiscope.sim.propellers import PropellerParams, Rotor, disc_pixels
 from evperiscope.sim.simulator import Simulator, T0_US
-from evperiscope.sim.world import camera_rays
 
 
 def _run(sim, n):

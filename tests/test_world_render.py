@@ -5,8 +5,9 @@ import pytest
 
 from evperiscope.errors import InputError
 from evperiscope.geometry import make_T
+from evperiscope.rig import R_FLU_CV
 from evperiscope.sim.world import HIT_CROWN, HIT_GRASS, HIT_TRUNK, GrassPatch, Tree, World, render_depth
-from evperiscope.sim.world_sensors import R_FLU_CV, UgvLidar, forward_view_blockage, pinhole
+from evperiscope.sim.world_sensors import UgvLidar, forward_view_blockage, pinhole
 
 
 def _cam():

@@ -47,11 +47,12 @@ import numpy as np
 
 from ..errors import InputError
 from ..mapping.occupancy import MapConfig, VoxelMap, depth_points
-from ..mapping.periscope import (REGISTRATIONS, T_UGV_EVCAM, EstimateNoise, ImuAttitude, RelPoseFuser,
-                                 TrackingMotion, VioDrift, WindSpec, depthcam_in_world, registration_pose)
+from ..mapping.periscope import (REGISTRATIONS, EstimateNoise, ImuAttitude, RelPoseFuser, TrackingMotion, VioDrift,
+                                 WindSpec, depthcam_in_world, registration_pose)
 from ..mapping.tracker import PurePursuit
 from ..mapping.ugv import Unicycle
 from ..report import Report
+from ..rig import T_UGV_EVCAM
 from ..sim.world import (HIT_GRASS, ORCHARD_FIELD_MARGIN_M, ORCHARD_OUTER_ROWS, World, _sdf_box,
                          _sdf_ellipsoid, _sdf_trunk, orchard_world)
 from ..sim.world_sensors import LIDAR_MODELS, LidarOdometry, UgvLidar, ugv_camera_sensor, uav_depth_sensor

@@ -35,12 +35,13 @@ import numpy as np
 from ..errors import InputError
 from ..geometry import euler_zyx_from_rot
 from ..mapping.navigator import Navigator, ugv_pose_in_map
-from ..mapping.periscope import (T_UGV_EVCAM, EstimateNoise, ImuAttitude, TrackingMotion, VioDrift, VioMapFrame,
-                                 WindSpec, registration_pose)
+from ..mapping.periscope import (EstimateNoise, ImuAttitude, TrackingMotion, VioDrift, VioMapFrame, WindSpec,
+                                 registration_pose)
 from ..mapping.ugv import UgvParams, Unicycle
 from ..report import Report
+from ..rig import T_BODY_DEPTHCAM, T_UGV_EVCAM
 from ..sim.world import World
-from ..sim.world_sensors import T_BODY_DEPTHCAM, uav_depth_sensor
+from ..sim.world_sensors import uav_depth_sensor
 
 HELP = "closed-loop navigation through foliage: success rate, path length, time, tracking RMSE over seeded runs"
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from ..camera import camera_rays
 from ..errors import ConfigError, InputError
 
 
@@ -154,7 +155,6 @@ class VoxelMap:
     def integrate_depth(self, depth: np.ndarray, cam, T_world_cam: np.ndarray, stride: int | None = None,
                         max_range_m: float | None = None) -> IntegrationStats:
         """Integrate a depth image (metres along the optical axis, NaN/<=0 = no return)."""
-        from ..sim.world import camera_rays  # pure numpy helper, no simulator state
 
         depth = np.asarray(depth)
         if depth.shape != (cam.height, cam.width):
@@ -204,7 +204,6 @@ def depth_points(depth: np.ndarray, cam, T_world_cam: np.ndarray, stride: int = 
 
     The same points :meth:`VoxelMap.integrate_depth` integrates (for point-cloud maps without carving).
     """
-    from ..sim.world import camera_rays  # pure numpy helper, no simulator state
 
     depth = np.asarray(depth)
     if depth.shape != (cam.height, cam.width):

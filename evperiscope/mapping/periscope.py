@@ -26,9 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..geometry import invert_T, make_T, rot_from_euler_zyx, rot_from_rotvec, rot_z
-from ..sim.world_sensors import T_BODY_DEPTHCAM
+from ..rig import T_BODY_DEPTHCAM, T_UGV_EVCAM
 
-T_UGV_EVCAM = make_T(np.eye(3), (0.0, 0.0, 0.35))
 SETPOINT_ALT_M = 1.5
 RELPOSE_SOURCES = ("fixed", "estimated", "truth")
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange  # noqa: F401  (prange kept for future parallel kernels)
 
-from .world import camera_rays
+from ..camera import camera_rays
 
 
 @dataclass(frozen=True)

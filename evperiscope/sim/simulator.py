@@ -30,11 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import CameraModel, default_camera
+from ..camera import CameraModel, camera_rays, default_camera
 from ..errors import InputError
 from ..events import EVENT_DTYPE, empty_events
 from ..geometry import QuadGeometry, invert_T, make_T, rot_z
 from ..messages import VelocityCommand
+from ..rig import T_ugv_cam  # noqa: F401  (re-export: control imports it from here)
+from ..rig import T_UGV_EVCAM as _T_UGV_CAM
 from .propellers import PropellerParams, Rotor, disc_bboxes, disc_rim_points, rotor_overrides
 from .scenarios import Scenario, ScriptedPilot, get_scenario, list_scenarios  # noqa: F401  (re-export)
 from .scene import DiscOccluder, Lighting, Sky, composite, render_silhouette, silhouette_points, uav_parts
@@ -42,17 +44,7 @@ from .sensor_model import EventSensor, SensorParams, fill_window
 
 T0_US = 1_700_000_000_000_000
 """Simulation clock origin (an epoch-like stamp, like a real bag)."""
-CAM_HEIGHT_M = 0.35
-"""Event camera height above the UGV base (contract)."""
 WINDOW_US = 5000
-
-
-def T_ugv_cam() -> np.ndarray:
-    """Mounting of the event camera on the UGV (contract): identity rotation, 0.35 m up."""
-    return make_T(np.eye(3), (0.0, 0.0, CAM_HEIGHT_M))
-
-
-_T_UGV_CAM = T_ugv_cam()  # the same, made once (the per-window geometry reads it)
 
 
 @dataclass
@@ -200,7 +192,6 @@ class Simulator:
         self.sky = Sky(self.camera, R_world_cam, self.lighting, seed=self.seed + 6,
                        pose_fn=lambda t_rel_us: self._T_world_cam(t_rel_us * 1e-6))
         self.sensor = EventSensor(self.camera.width, self.camera.height, sp, seed=self.seed + 7, origin_us=T0_US)
-        from .world import camera_rays
 
         self.rays = np.ascontiguousarray(camera_rays(self.camera), dtype=np.float64)
         self.parts = uav_parts(self.geometry)

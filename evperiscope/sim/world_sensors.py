@@ -1,6 +1,6 @@
 """Sensors that look at the simulated :class:`~evperiscope.sim.world.World`.
 
-* :func:`uav_depth_camera` / :data:`T_BODY_DEPTHCAM` / :class:`DepthCamera`: the
+* :func:`uav_depth_camera` / :class:`DepthCamera`: the
   UAV's forward ZED-Mini-like depth camera (640 x 360, ~30 Hz, noise growing
   with the square of depth, like stereo).
 * :class:`UgvCamera`: the UGV's forward stereo/depth camera near the ground
@@ -22,16 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..camera import CameraModel
-from ..geometry import make_T, rot_y, rot_z
+from ..geometry import make_T, rot_z
+from ..rig import T_BODY_DEPTHCAM, T_UGV_FWDCAM, T_UGV_LIDAR, UGV_LIDAR_HEIGHT_M
 from .world import HIT_GRASS, World, render_depth
-
-# OpenCV camera axes expressed in a FLU body: x_cam = -y_body, y_cam = -z_body, z_cam = +x_body
-R_FLU_CV = np.column_stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])
-
-
-def forward_camera_pose(pitch_down_rad: float = 0.0, t_body=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """``T_body_cam`` of a forward-looking OpenCV camera on a FLU body, pitched down by ``pitch_down_rad``."""
-    return make_T(rot_y(pitch_down_rad) @ R_FLU_CV, t_body)
 
 
 def pinhole(width: int, height: int, hfov_deg: float, name: str) -> CameraModel:
@@ -45,10 +38,6 @@ def uav_depth_camera() -> CameraModel:
     return pinhole(640, 360, 90.0, "uav_depth")
 
 
-UAV_DEPTH_PITCH_DOWN_RAD = np.radians(10.0)
-"""The UAV depth camera looks forward and 10 deg down (from 1.85 m it sees the ground from 2.3 m ahead)."""
-T_BODY_DEPTHCAM = forward_camera_pose(UAV_DEPTH_PITCH_DOWN_RAD, (0.08, 0.0, -0.03))
-"""Pose of the UAV depth camera (OpenCV) in the UAV body frame (FLU)."""
 UAV_DEPTH_RATE_HZ = 30.0
 UAV_DEPTH_MAX_RANGE_M = 12.0
 
@@ -90,20 +79,12 @@ def uav_depth_sensor(seed: int = 0) -> DepthCamera:
     return DepthCamera(uav_depth_camera(), T_BODY_DEPTHCAM, UAV_DEPTH_MAX_RANGE_M, 0.0015, seed)
 
 
-UGV_CAMERA_HEIGHT_M = 0.45
-T_UGV_FWDCAM = forward_camera_pose(np.radians(5.0), (0.30, 0.0, UGV_CAMERA_HEIGHT_M))
-"""Pose of the UGV's forward stereo camera in the UGV base frame (slightly pitched down)."""
-
-
 def ugv_camera_sensor(seed: int = 0, max_range_m: float = 8.0) -> DepthCamera:
     """The UGV's forward depth/stereo camera, 0.45 m above the ground, short range."""
     return DepthCamera(pinhole(640, 360, 90.0, "ugv_forward"), T_UGV_FWDCAM, max_range_m, 0.0025, seed)
 
 
 # ---------------------------------------------------------------- UGV LiDAR
-
-UGV_LIDAR_HEIGHT_M = 0.70
-T_UGV_LIDAR = make_T(np.eye(3), (0.0, 0.0, UGV_LIDAR_HEIGHT_M))
 
 LIDAR_MODELS: dict[str, dict] = {
     "vlp16": {"n_beams": 16, "n_columns": 1800, "vfov_half_deg": 15.0, "max_range_m": 100.0, "rate_hz": 10.0,
