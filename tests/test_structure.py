@@ -28,7 +28,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/eval/mapping.py run_orchard",
         "evperiscope/io/ros2.py messages",
         "evperiscope/pipeline.py step",
-        "evperiscope/sim/simulator.py __init__",
         "evperiscope/viz/rerun_bridge.py _on_window",
     },
     "import circles": {
@@ -61,9 +60,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/io/ros2.py",
         "evperiscope/perception/cluster.py",
         "evperiscope/perception/fastdecay.py",
-        "evperiscope/sim/dynamics.py",
-        "evperiscope/sim/sensor_model.py",
-        "evperiscope/sim/simulator.py",
         "evperiscope/viz/rerun_bridge.py",
     },
 }

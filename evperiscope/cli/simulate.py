@@ -50,7 +50,8 @@ def run(args) -> int:
         raise InputError(f"unknown scenario {args.scenario!r}; choose one of: {', '.join(SCENARIOS)}")
     if args.duration is not None and not args.duration > 0:
         raise InputError(f"--duration must be positive, got {args.duration}")
-    from ..sim.simulator import Simulator, decay_png
+    from ..sim.recording import decay_png
+    from ..sim.simulator import Simulator
 
     camera = None
     if args.calib:

@@ -35,7 +35,10 @@ MAX_IV = 24
 
 @dataclass(frozen=True)
 class PropellerParams:
-    """Blade shape and appearance (7-inch 2-blade propellers by default)."""
+    """Blade shape and appearance (7-inch 2-blade propellers by default).
+
+    Simulated physics, not user configuration: not part of :class:`~evperiscope.config.Config`.
+    """
 
     n_blades: int = 2
     hub_radius_frac: float = 0.14

@@ -24,58 +24,23 @@ Simulation clock starts at ``T0_US`` = 1_700_000_000_000_000.
 from __future__ import annotations
 
 import math
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from ..camera import CameraModel, camera_rays, default_camera
 from ..errors import InputError
-from ..events import EVENT_DTYPE, empty_events
+from ..events import empty_events
 from ..geometry import QuadGeometry, invert_T, make_T, rot_z
 from ..messages import VelocityCommand
 from ..rig import T_ugv_cam  # noqa: F401  (re-export: control imports it from here)
 from ..rig import T_UGV_EVCAM as _T_UGV_CAM
 from .propellers import PropellerParams, Rotor, disc_bboxes, disc_rim_points, rotor_overrides
+from .recording import record
 from .scenarios import Scenario, ScriptedPilot, get_scenario, list_scenarios  # noqa: F401  (re-export)
 from .scene import DiscOccluder, Lighting, Sky, composite, render_silhouette, silhouette_points, uav_parts
-from .sensor_model import EventSensor, SensorParams, fill_window
-
-T0_US = 1_700_000_000_000_000
-"""Simulation clock origin (an epoch-like stamp, like a real bag)."""
-WINDOW_US = 5000
-
-
-@dataclass
-class DepthSample:
-    t_us: int
-    image: np.ndarray
-    """float32 HxW metres, NaN = no return."""
-    cam: CameraModel
-    T_world_cam: np.ndarray
-
-
-@dataclass
-class StepOutput:
-    t0_us: int
-    t1_us: int
-    events: np.ndarray = field(repr=False)
-    T_cam_body: np.ndarray = field(repr=False)
-    T_world_uav: np.ndarray = field(repr=False)
-    T_world_ugv: np.ndarray = field(repr=False)
-    vio: object = None
-    depth: DepthSample | None = None
-    gps: object = None
-    mode: str = ""
-    done: bool = False
-    cmd: VelocityCommand | None = None
-    v_world_uav: np.ndarray | None = field(default=None, repr=False)
-    omega_body_uav: np.ndarray | None = field(default=None, repr=False)
-    rotor_rpm: np.ndarray | None = field(default=None, repr=False)
-    T_world_intruder: np.ndarray | None = field(default=None, repr=False)
-    ugv_image: DepthSample | None = None
-    """UGV forward camera (10 Hz, mono8 shaded by depth: near = bright; grass blocks it), world scenarios only."""
+from .sensor_kernels import fill_window
+from .sensor_model import EventSensor, SensorParams
+from .step import T0_US, WINDOW_US, DepthSample, StepOutput
 
 
 def _wind_model(scn: Scenario, seed: int):
@@ -104,8 +69,6 @@ class Simulator:
     def __init__(self, scenario: Scenario, seed: int = 0, camera: CameraModel | None = None,
                  geometry: QuadGeometry | None = None, sensor_params: SensorParams | None = None,
                  prop_params: PropellerParams | None = None, lighting: Lighting | None = None):
-        from .dynamics import Quadrotor, QuadrotorParams
-
         self.scenario = scn = scenario
         self.seed = int(seed)
         self.camera = camera or default_camera()
@@ -119,7 +82,28 @@ class Simulator:
         self.n_windows = int(math.ceil(self.duration_s * 1e6 / self.window_us))
         self.k = 0
         rng = np.random.default_rng(self.seed)
-        # ---------------------------------------------------------- world and rig
+        self._init_world(scn)
+        cam0 = self._T_world_cam(0.0)[:3, 3]
+        self._init_uavs(scn, cam0)
+        self.vio, self.gps = _uav_sensors(self.seed + 4)
+        self._init_depth_cameras(scn)
+        self._init_scene(scn, lighting, sensor_params, prop_params)
+        self.rays = np.ascontiguousarray(camera_rays(self.camera), dtype=np.float64)
+        self.parts = uav_parts(self.geometry)
+        n_pix = self.camera.width * self.camera.height
+        self._S0 = np.zeros(n_pix, np.float32)
+        self._S1 = np.zeros(n_pix, np.float32)
+        self._valid = np.zeros(n_pix, np.int64)
+        self._disc_scratch = np.full(n_pix, -1, np.int64)  # rotor_overrides' nearest-disc scratch
+        self._last_tick = None
+        self._occluder_center = None
+        self.full_scan = False
+        """Scan every pixel every window (reference for the sparse scan; slower, same events)."""
+        self._pwm_phase = rng.uniform(0, 1e6 / max(self.prop_params.led_pwm_hz, 1.0), 8)
+        self._render_events = True
+
+    def _init_world(self, scn: Scenario) -> None:
+        """The scenario's world (trees, grass), the UGV's start and drive path."""
         self.world = None
         ugv0 = np.zeros(3)
         self.ugv_path = None
@@ -133,8 +117,11 @@ class Simulator:
         self.ugv_start = ugv0
         self.ugv_yaw = 0.0
         self._ugv_drive = None  # (x, y, yaw, t_s, v, omega) once set_ugv_velocity() is used
-        cam0 = self._T_world_cam(0.0)[:3, 3]
-        # ---------------------------------------------------------- UAV(s)
+
+    def _init_uavs(self, scn: Scenario, cam0: np.ndarray) -> None:
+        """The UAV (and the intruder), the scripted pilot and the wind; the hover settled in the wind."""
+        from .dynamics import Quadrotor, QuadrotorParams
+
         qp = QuadrotorParams(geometry=self.geometry)
         yaw0 = math.radians(scn.yaw_deg)
         if scn.profile == "takeoff-land":
@@ -160,7 +147,9 @@ class Simulator:
             for i in range(n_settle):
                 c = self.pilot.command(T0_US, 0.0, self.quad, cam0)
                 self.quad.step(0.005, c, self.wind.sample(i * 0.005, self.quad.p_world))
-        self.vio, self.gps = _uav_sensors(self.seed + 4)
+
+    def _init_depth_cameras(self, scn: Scenario) -> None:
+        """The UAV's depth camera and the UGV's forward camera (world scenarios with depth)."""
         self.depth_sensor = None
         if self.world is not None and scn.depth:
             from .world_sensors import DepthCamera, uav_depth_sensor
@@ -177,7 +166,9 @@ class Simulator:
             self.ugv_camera = DepthCamera(u.cam.with_size(320, 180), u.T_mount_cam, u.max_range_m,
                                           u.noise_coeff_per_m, self.seed + 8)
         self._next_ugv_cam_us = T0_US
-        # ---------------------------------------------------------- scene and sensor
+
+    def _init_scene(self, scn: Scenario, lighting, sensor_params, prop_params) -> None:
+        """Lighting, sky, the event sensor and the propeller model."""
         self.lighting = lighting or (Lighting.night() if scn.night else Lighting())
         if not scn.sun or scn.night:
             self.lighting = _replace(self.lighting, sun=False)
@@ -192,20 +183,6 @@ class Simulator:
         self.sky = Sky(self.camera, R_world_cam, self.lighting, seed=self.seed + 6,
                        pose_fn=lambda t_rel_us: self._T_world_cam(t_rel_us * 1e-6))
         self.sensor = EventSensor(self.camera.width, self.camera.height, sp, seed=self.seed + 7, origin_us=T0_US)
-
-        self.rays = np.ascontiguousarray(camera_rays(self.camera), dtype=np.float64)
-        self.parts = uav_parts(self.geometry)
-        n_pix = self.camera.width * self.camera.height
-        self._S0 = np.zeros(n_pix, np.float32)
-        self._S1 = np.zeros(n_pix, np.float32)
-        self._valid = np.zeros(n_pix, np.int64)
-        self._disc_scratch = np.full(n_pix, -1, np.int64)  # rotor_overrides' nearest-disc scratch
-        self._last_tick = None
-        self._occluder_center = None
-        self.full_scan = False
-        """Scan every pixel every window (reference for the sparse scan; slower, same events)."""
-        self._pwm_phase = rng.uniform(0, 1e6 / max(self.prop_params.led_pwm_hz, 1.0), 8)
-        self._render_events = True
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -490,192 +467,3 @@ def _replace(obj, **kw):
     from dataclasses import replace
 
     return replace(obj, **kw)
-
-
-# ---------------------------------------------------------------- writing a recording
-
-TOPICS = {
-    "events": "/dvs/events", "camera_info": "/dvs/camera_info", "gt_cam_body": "/ground_truth/T_cam_body",
-    "gt_uav": "/ground_truth/uav", "gt_ugv": "/ground_truth/ugv", "vio": "/uav/vio/odom",
-    "depth": "/uav/depth/image", "depth_info": "/uav/depth/camera_info", "gps": "/uav/gps/pose",
-    "cmd": "/cmd/velocity", "gt_intruder": "/ground_truth/intruder", "ugv_image": "/ugv/camera/image",
-    "ugv_info": "/ugv/camera/camera_info",
-}
-
-
-def _sample_pose(sample):
-    """(t_us or None, T 4x4, v_lin, v_ang, cov) from a sim-flight sensor sample (dataclass or dict)."""
-    get = (lambda k, d=None: sample.get(k, d)) if isinstance(sample, dict) else (lambda k, d=None: getattr(sample, k, d))
-    T = get("T_world_body")
-    if T is None:
-        T = get("T_odom_body")
-    if T is None:
-        T = get("T")
-    if T is None:
-        p = get("p_world")
-        if p is None:
-            p = get("p")
-        T = make_T(np.eye(3), p) if p is not None else None
-    t_us = get("t_us")
-    if t_us is None and get("t_s") is not None:
-        t_us = T0_US + int(round(get("t_s") * 1e6))
-    v = get("v_lin")
-    if v is None:
-        v = get("v_world", np.zeros(3))
-    w = get("v_ang")
-    if w is None:
-        w = get("omega_body", np.zeros(3))
-    cov = get("cov")
-    if cov is not None and np.shape(cov) != (6, 6):
-        cov = None
-    return t_us, T, v, w, cov
-
-
-def write_step(writer, sim: "Simulator", out: StepOutput, event_packets: list[np.ndarray]) -> None:
-    """Write one simulated window's messages (everything but the events' packetization)."""
-    cam = sim.camera
-    for pkt in event_packets:
-        writer.write_events(TOPICS["events"], pkt, cam.width, cam.height, frame_id="dvs",
-                            stamp_us=int(pkt["t"][-1]))
-    t1 = out.t1_us
-    writer.write_pose(TOPICS["gt_cam_body"], t1, out.T_cam_body, "cam")
-    writer.write_pose(TOPICS["gt_uav"], t1, out.T_world_uav, "world")
-    writer.write_pose(TOPICS["gt_ugv"], t1, out.T_world_ugv, "world")
-    if out.T_world_intruder is not None:
-        writer.write_pose(TOPICS["gt_intruder"], t1, out.T_world_intruder, "world")
-    if out.cmd is not None and not (out.cmd.vx_mps == out.cmd.vy_mps == out.cmd.vz_mps == out.cmd.yaw_rate_radps == 0
-                                    and out.cmd.action.value != "none"):
-        c = out.cmd
-        writer.write_twist(TOPICS["cmd"], t1, (c.vx_mps, c.vy_mps, c.vz_mps), (0.0, 0.0, c.yaw_rate_radps), "uav_body")
-    if out.vio is not None:
-        t_us, T, v, w, cov = _sample_pose(out.vio)
-        if T is not None:
-            writer.write_odometry(TOPICS["vio"], int(t_us or t1), T, v, w, "odom", "uav", pose_cov=cov)
-    if out.gps is not None:
-        t_us, T, _, _, _ = _sample_pose(out.gps)
-        if T is not None:
-            writer.write_pose(TOPICS["gps"], int(t_us or t1), T, "world")
-    if out.depth is not None:
-        writer.write_image(TOPICS["depth"], out.depth.t_us, out.depth.image.astype(np.float32), "32FC1", "uav_depth")
-        writer.write_camera_info(TOPICS["depth_info"], out.depth.cam, out.depth.t_us, frame_id="uav_depth")
-    if out.ugv_image is not None:
-        writer.write_image(TOPICS["ugv_image"], out.ugv_image.t_us, out.ugv_image.image, "mono8", "ugv_camera")
-        writer.write_camera_info(TOPICS["ugv_info"], out.ugv_image.cam, out.ugv_image.t_us, frame_id="ugv_camera")
-
-
-def _write_tum(path: Path, t_us: np.ndarray, T: np.ndarray) -> None:
-    try:
-        from ..io.tum import write_tum
-    except ImportError:
-        write_tum = None
-    if write_tum is not None:
-        write_tum(path, t_us, T)
-        return
-    from ..geometry import quat_xyzw_from_rot
-
-    with open(path, "w") as f:  # conventions.md TUM format
-        f.write("# t x y z qx qy qz qw  (T_cam_body ground truth, simulated)\n")
-        for ti, Ti in zip(t_us, T):
-            q = quat_xyzw_from_rot(Ti[:3, :3])
-            x, y, z = Ti[:3, 3]
-            f.write(f"{ti * 1e-6:.6f} {x:.6f} {y:.6f} {z:.6f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
-
-
-def record(sim: "Simulator", path, duration_s: float | None = None, progress: bool = True) -> dict:
-    """Run ``sim`` and write ``path`` (.mcap) plus ``path.gt.tum``; returns a summary dict."""
-    from ..io.ros2 import McapWriter
-
-    path = Path(path)
-    if path.parent and not path.parent.exists():
-        raise InputError(f"output directory does not exist: {path.parent}")
-    n = sim.n_windows - sim.k
-    if duration_s is not None:
-        n = min(n, int(math.ceil(duration_s * 1e6 / sim.window_us)))
-    pk_rng = np.random.default_rng(sim.seed + 104729)  # packet lengths: independent of the physics
-    pending: list[np.ndarray] = []
-    next_cut = sim.t_us + int(pk_rng.integers(1000, 4001))
-    n_ev = 0
-    gt_t, gt_T = [], []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n, unit="win", desc=f"simulate {sim.scenario.name}", leave=False)
-    wall0 = time.perf_counter()
-    with McapWriter(path) as w:
-        w.write_camera_info(TOPICS["camera_info"], sim.camera, sim.t_us, frame_id="dvs")
-        next_info = sim.t_us + 1_000_000
-        for i in range(n):
-            out = sim.step()
-            if out.events.shape[0]:
-                pending.append(out.events)
-            packets = []
-            while next_cut <= out.t1_us:
-                buf = np.concatenate(pending) if len(pending) > 1 else (pending[0] if pending else empty_events(0))
-                k = int(np.searchsorted(buf["t"], next_cut, side="left"))
-                if k:
-                    packets.append(buf[:k])
-                pending = [buf[k:]] if k < buf.shape[0] else []
-                next_cut += int(pk_rng.integers(1000, 4001))
-            n_ev += int(out.events.shape[0])
-            write_step(w, sim, out, packets)
-            if out.t1_us >= next_info:
-                w.write_camera_info(TOPICS["camera_info"], sim.camera, out.t1_us, frame_id="dvs")
-                next_info += 1_000_000
-            gt_t.append(out.t1_us)
-            gt_T.append(out.T_cam_body)
-            if bar is not None:
-                bar.update(1)
-        if pending:
-            buf = np.concatenate(pending)
-            if buf.shape[0]:
-                w.write_events(TOPICS["events"], buf, sim.camera.width, sim.camera.height, frame_id="dvs",
-                               stamp_us=int(buf["t"][-1]))
-    if bar is not None:
-        bar.close()
-    wall = time.perf_counter() - wall0
-    tum = path.with_name(path.name[:-5] + ".gt.tum" if path.name.endswith(".mcap") else path.name + ".gt.tum")
-    _write_tum(tum, np.asarray(gt_t, dtype=np.int64), np.asarray(gt_T))
-    sim_s = n * sim.window_us * 1e-6
-    return {"path": str(path), "tum": str(tum), "scenario": sim.scenario.name, "seed": sim.seed,
-            "duration_s": sim_s, "n_events": n_ev, "event_rate_mevps": n_ev / max(sim_s, 1e-9) / 1e6,
-            "dropped_events": sim.sensor.dropped, "wall_s": wall, "x_realtime": sim_s / max(wall, 1e-9)}
-
-
-# ---------------------------------------------------------------- decay images (show your work)
-
-def decay_image(events: np.ndarray, t_end_us: int, width: int, height: int, tau_us: float = 20_000.0) -> np.ndarray:
-    """Leaky integrator S(u,v) = sum exp(-(t_end - t) / tau) over events (polarity ignored), float32 HxW."""
-    img = np.zeros(width * height, np.float64)
-    if events.shape[0]:
-        wgt = np.exp(-(t_end_us - events["t"].astype(np.float64)) / tau_us)
-        img = np.bincount(events["y"].astype(np.int64) * width + events["x"], weights=wgt, minlength=width * height)
-    return img.reshape(height, width).astype(np.float32)
-
-
-def decay_png(sim: "Simulator", path, t_s: float = 0.5, tau_us: float = 20_000.0, title: str | None = None) -> dict:
-    """Simulate ``t_s`` seconds and save the decay image of the last ~5 tau as a PNG (inferno colormap)."""
-    import cv2
-
-    keep_us = int(5 * tau_us)
-    n = int(math.ceil(t_s * 1e6 / sim.window_us))
-    chunks: list[np.ndarray] = []
-    for _ in range(n):
-        out = sim.step()
-        chunks.append(out.events)
-        t_lim = out.t1_us - keep_us
-        while chunks and (chunks[0].shape[0] == 0 or chunks[0]["t"][-1] < t_lim):
-            chunks.pop(0)
-    ev = np.concatenate(chunks) if chunks else empty_events(0)
-    img = decay_image(ev, sim.t_us, sim.camera.width, sim.camera.height, tau_us)
-    nz = img[img > 0]
-    hi = float(np.percentile(nz, 99.5)) if nz.size else 1.0
-    u8 = np.clip(255 * np.sqrt(img / max(hi, 1e-9)), 0, 255).astype(np.uint8)
-    u8 = (u8 // 16) * 17  # 16 levels: small PNGs, no visible loss on a colormap
-    rgb = cv2.applyColorMap(u8, cv2.COLORMAP_INFERNO)
-    label = title or f"{sim.scenario.name}  t={t_s:.2f}s  tau={tau_us / 1000:g}ms"
-    cv2.putText(rgb, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), rgb, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        raise InputError(f"could not write {path}")
-    return {"path": str(path), "n_events": int(ev.shape[0]), "t_s": t_s}

@@ -233,8 +233,8 @@ def _orchard(seed: int, outer_rows: int = ORCHARD_OUTER_ROWS,
     The block goes on beyond them: ``outer_rows`` more rows each side (default 6, out to +-45 m: past the
     40 m reach of the OS0-128, so no sensor sees an edge of the block sideways), and the orchard floor,
     unmown grass 0.5 m tall (a sparse medium: mean free path 0.25 m), reaches ``field_margin_m`` beyond the
-    area of interest (default 45 m). ``outer_rows=0, field_margin_m=0`` is the earlier 4-row block whose
-    field ended at the area of interest. The four middle rows are the same for any ``outer_rows``
+    area of interest (default 45 m). ``outer_rows=0, field_margin_m=0`` is a 4-row block whose
+    field ends at the area of interest. The four middle rows are the same for any ``outer_rows``
     (they draw their seed jitter first).
     """
     rng = np.random.default_rng(seed)
