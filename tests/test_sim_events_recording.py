@@ -71,8 +71,6 @@ def test_cli_overrides_fields_and_geometry(tmp_path):
 
 
 def test_bench_sim_reports_speed_and_checks_the_baseline_tree(tmp_path):
-    import argparse
-
     import pytest
 
     from evperiscope.bench import sim as bench
@@ -80,6 +78,5 @@ def test_bench_sim_reports_speed_and_checks_the_baseline_tree(tmp_path):
 
     r = bench.measure("hover-6m", 0.02, seed=0, write=False)
     assert r["events"] > 0 and r["x_rt_cpu"] > 0 and r["off_x_rt_cpu"] > 0 and "write_x_rt_cpu" not in r
-    args = argparse.Namespace(seconds=0.02, cases="hover-6m", no_write=True, seed=0, baseline=str(tmp_path))
     with pytest.raises(InputError, match="baseline"):
-        bench.run(args)
+        bench.report(seconds=0.02, cases="hover-6m", write=False, seed=0, baseline=str(tmp_path))

@@ -35,9 +35,7 @@ KNOWN: dict[str, set[str]] = {
     },
     "layer violations": {
         "evperiscope.bench.io declares command-line arguments (argparse only in cli/)",
-        "evperiscope.bench.mapping declares command-line arguments (argparse only in cli/)",
         "evperiscope.bench.pipeline declares command-line arguments (argparse only in cli/)",
-        "evperiscope.bench.sim declares command-line arguments (argparse only in cli/)",
         "evperiscope.bench.viz declares command-line arguments (argparse only in cli/)",
         "evperiscope.control.closed_loop imports evperiscope.runtime (control -> runtime)",
         "evperiscope.control.closed_loop imports evperiscope.sim.dynamics (control -> sim)",

@@ -24,12 +24,6 @@ from ..report import Report
 from ..sim.world import World, render_depth
 from ..sim.world_sensors import UgvLidar, uav_depth_sensor
 
-HELP = "depth frames (640x360) integrated per second on one core (target >= 30), plus render/LiDAR/planning timings"
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--frames", type=int, default=40, help="depth frames to integrate (default 40)")
-
 
 def _timeit(fn, n: int) -> float:
     t0 = time.perf_counter()
@@ -38,8 +32,9 @@ def _timeit(fn, n: int) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def run(args) -> Report:
-    n = max(2, int(args.frames))
+def report(frames: int = 40) -> Report:
+    """Time ``frames`` depth-frame integrations and the other mapping stages."""
+    n = max(2, int(frames))
     world = World.scene("orchard")
     sensor = uav_depth_sensor(seed=0)
     cam = sensor.cam

@@ -13,7 +13,7 @@ robust to a shared machine), ``x rt (wall)`` the wall clock of this run.
 ``--baseline DIR`` measures another source tree of the project (e.g. an older
 commit unpacked with ``git archive <rev> evperiscope | tar -x -C DIR``) in a
 subprocess, interleaved case by case with this one, and reports the speed-up
-measured in the same run (the old event path is not kept in the package).
+measured in the same run.
 """
 
 from __future__ import annotations
@@ -28,19 +28,7 @@ from pathlib import Path
 from ..errors import InputError
 from ..report import Report
 
-HELP = "simulator speed (x real time, one core) at 0.5, 2 and 6 m and at night"
-
 CASES = [("hover-0.5m", "0.5 m"), ("hover-2m", "2 m"), ("hover-6m", "6 m"), ("night", "night (1.5 m, LEDs)")]
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--seconds", type=float, default=1.0, help="simulated seconds per case (default %(default)s)")
-    p.add_argument("--cases", default=",".join(c for c, _ in CASES),
-                   help="comma-separated scenarios (default: %(default)s)")
-    p.add_argument("--no-write", action="store_true", help="skip the MCAP-writing measurement")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--baseline", metavar="DIR", default=None,
-                   help="another source tree (containing evperiscope/) to measure in the same run for a speed-up ratio")
 
 
 def measure(scenario: str, seconds: float, seed: int = 0, write: bool = True, events_off: bool = True) -> dict:
@@ -79,6 +67,36 @@ def measure(scenario: str, seconds: float, seed: int = 0, write: bool = True, ev
     return res
 
 
+def time_step_us(n_steps: int = 2000, dt_s: float = 0.005, with_wind: bool = True, seed: int = 0) -> dict:
+    """The cost of :meth:`~evperiscope.sim.dynamics.Quadrotor.step` (and of a wind sample).
+
+    Returns ``dict(step_us=..., wind_us=..., n_steps=...)``: mean wall time per call in microseconds,
+    measured after a warm-up (numba compiled), hovering at 2 m in a 12 mph wind.
+    """
+    import numpy as np
+
+    from ..messages import VelocityCommand
+    from ..sim.dynamics import Quadrotor
+    from ..sim.wind import MPH, WindModel
+
+    q = Quadrotor(p_world0=(0.0, 0.0, 2.0), landed=False, rng=np.random.default_rng(seed))
+    wind = WindModel(12.0 * MPH, seed=seed) if with_wind else None
+    cmd = VelocityCommand(vx_mps=0.2)
+    winds = np.zeros((n_steps, 3))
+    for i in range(50):
+        q.step(dt_s, cmd, None)
+    t0 = time.perf_counter()
+    if wind is not None:
+        for i in range(n_steps):
+            winds[i] = wind.sample(i * dt_s, (0.0, 0.0, 2.0))
+    t1 = time.perf_counter()
+    for i in range(n_steps):
+        q.step(dt_s, cmd, winds[i])
+    t2 = time.perf_counter()
+    return dict(step_us=(t2 - t1) / n_steps * 1e6, wind_us=(t1 - t0) / n_steps * 1e6 if wind else 0.0,
+                n_steps=n_steps)
+
+
 _BASELINE = """
 import json, sys
 sys.path.insert(0, sys.argv[1])
@@ -97,23 +115,26 @@ def measure_baseline(root: str, scenario: str, seconds: float, seed: int = 0) ->
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def run(args) -> Report:
+def report(seconds: float = 1.0, cases: str = ",".join(c for c, _ in CASES), write: bool = True, seed: int = 0,
+           baseline: str | None = None) -> Report:
+    """Simulator speed for each of the comma-separated ``cases``; ``baseline``: another source tree, measured
+    in the same run for a speed-up ratio."""
     import os
 
-    if args.baseline is not None and not (Path(args.baseline) / "evperiscope" / "sim" / "simulator.py").is_file():
-        raise InputError(f"--baseline {args.baseline}: no evperiscope/sim/simulator.py under it")
+    if baseline is not None and not (Path(baseline) / "evperiscope" / "sim" / "simulator.py").is_file():
+        raise InputError(f"--baseline {baseline}: no evperiscope/sim/simulator.py under it")
     rep = Report("evperiscope bench sim: simulator speed")
     cols = ["scenario", "events Mev/s", "ms/window (cpu)", "x rt (cpu)", "x rt (wall)", "x rt events off (cpu)",
             "x rt + mcap (cpu)", "mcap MB/s"]
-    if args.baseline is not None:
+    if baseline is not None:
         cols += ["baseline ms/window (cpu)", "speed-up (same run)"]
     t = rep.table("speed per scenario (x real time; > 1 is faster than real time)", cols)
     labels = dict(CASES)
     results = []
     nan = float("nan")
-    for name in [c.strip() for c in args.cases.split(",") if c.strip()]:
-        base = measure_baseline(args.baseline, name, args.seconds, args.seed) if args.baseline is not None else None
-        r = measure(name, args.seconds, args.seed, write=not args.no_write)
+    for name in [c.strip() for c in cases.split(",") if c.strip()]:
+        base = measure_baseline(baseline, name, seconds, seed) if baseline is not None else None
+        r = measure(name, seconds, seed, write=write)
         row = [f"{name} ({labels[name]})" if name in labels else name, r["mevps"], r["ms_per_window_cpu"],
                r["x_rt_cpu"], r["x_rt_wall"], r.get("off_x_rt_cpu", nan), r.get("write_x_rt_cpu", nan),
                r.get("mcap_mb_per_s", nan)]
@@ -127,10 +148,10 @@ def run(args) -> Report:
         results.append(r)
         t.add(*row)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    rep.notes.append(f"{args.seconds:g} s simulated per case after an 8-window warm-up; "
+    rep.notes.append(f"{seconds:g} s simulated per case after an 8-window warm-up; "
                      f"load average during the run {load:.1f} on {os.cpu_count()} cores (wall figures suffer from it)")
     rep.notes.append("requirement: at least real time on one core at 2 m (x rt cpu >= 1 for hover-2m)")
-    if args.baseline is None:
+    if baseline is None:
         rep.notes.append("no before/after ratio in this run: pass --baseline DIR (an older source tree) to measure one")
     rep.data["cases"] = results
     return rep
