@@ -9,7 +9,7 @@ import math
 import pytest
 
 from evperiscope.errors import InputError
-from evperiscope.eval import control as ev
+from evperiscope.cli import eval_control as ev
 
 
 def _args(tmp_path, **kw):

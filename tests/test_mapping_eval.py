@@ -11,7 +11,8 @@ import pytest
 
 from evperiscope.errors import InputError
 from evperiscope.eval.mapping import lidar_label, run_orchard
-from evperiscope.eval.navigation import ClosedLoopDriver, _load_jsonl, run_many
+from evperiscope.eval.navigation import ClosedLoopDriver
+from evperiscope.eval.navigation_batch import _load_jsonl, run_many
 from evperiscope.geometry import make_T, rot_z
 from evperiscope.runtime import RunControl
 from evperiscope.sim.world import GrassPatch, Tree, World

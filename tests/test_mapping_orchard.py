@@ -142,6 +142,7 @@ def test_eval_mapping_report_has_the_carved_and_the_voxelized_tables(monkeypatch
     import argparse
 
     import evperiscope.eval.mapping as em
+    from evperiscope.cli import eval_mapping
 
     small = World(trees=(Tree(3.0, 2.0), Tree(3.0, 12.0)),
                   grass=(GrassPatch(-10.0, 16.0, -14.0, 18.0, height_m=0.3, density_per_m=4.0),),
@@ -149,9 +150,9 @@ def test_eval_mapping_report_has_the_carved_and_the_voxelized_tables(monkeypatch
     asked = []
     monkeypatch.setattr(em, "orchard_world", lambda seed, rows, margin: asked.append((rows, margin)) or small)
     p = argparse.ArgumentParser()
-    em.add_arguments(p)
+    eval_mapping.add_arguments(p)
     args = p.parse_args(["--lidar", "vlp16", "--speed", "2.0", "--outer-rows", "2", "--field-margin", "10"])
-    rep = em.run(args)
+    rep = eval_mapping.run(args)
     assert asked == [(2, 10.0)]
     carved, points = rep.tables[0], rep.tables[1]
     assert "floor_voxels_per_column" in carved.columns and "beyond_area_m3" in points.columns

@@ -1,6 +1,6 @@
 """``evperiscope eval control``: closed-loop tracking in 10-15 mph wind and seeded takeoff-track-land runs.
 
-Protocol (issue 5):
+Protocol:
 
 1. **Tracking**: the ``wind`` scenario (UAV held 1.5 m above the ground robot's
    camera) flown closed loop; after the track is handed over and ``settle_s``
@@ -25,8 +25,7 @@ Protocol (issue 5):
 
 ``--quick`` runs 10 landings and 20 s of tracking at 5.6 m/s with the gust gains.
 
-Running it (each landing run costs ~25-60 s of wall time here, a tracking run
-~1-3 min): ``--jobs N`` flies runs in N worker processes; ``--results
+Running it: ``--jobs N`` flies runs in N worker processes; ``--results
 FILE.jsonl`` appends one JSON line per finished run (its protocol, seed and
 numbers), and ``--resume`` skips the runs of the same protocol already in
 that file and reports over all of them (an interrupted or split run is
@@ -39,17 +38,15 @@ then acquires from cold at the takeoff altitude).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 import time
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..report import Report
-
-HELP = "closed-loop tracking RMSE in 10-15 mph wind and seeded takeoff-track-land landing statistics"
 
 PAPER_POS_M, PAPER_YAW_DEG = 0.125, 0.916
 TARGET_POS_M, TARGET_YAW_DEG = 0.06, 0.5
@@ -57,37 +54,28 @@ CAPTURE_M = 0.07
 MPH = 0.44704
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--runs", type=int, default=100, metavar="N", help="seeded landing runs (default 100)")
-    p.add_argument("--duration", type=float, default=60.0, metavar="S",
-                   help="scored tracking time per wind speed (default 60 s)")
-    p.add_argument("--winds", default="4.5,5.6,6.7", metavar="MPS,...",
-                   help="mean wind speeds of the tracking runs, m/s (default 4.5,5.6,6.7 = 10-15 mph)")
-    p.add_argument("--track-s", type=float, default=4.0, metavar="S",
-                   help="tracking time before the landing request in each landing run (default 4)")
-    p.add_argument("--seed", type=int, default=0, metavar="N", help="first seed (default 0)")
-    p.add_argument("--scenario", default="wind", help="tracking scenario (default wind)")
-    p.add_argument("--landing-scenario", default="takeoff-land", help="landing scenario (default takeoff-land)")
-    p.add_argument("--gains", default="field,wind,gust", metavar="PRESET,...",
-                   help="gain presets of the tracking runs (default field,wind,gust; see "
-                        "control.controller.GAIN_PRESETS)")
-    p.add_argument("--landing-gains", default="wind", metavar="PRESET", help="gain preset of the landing runs")
-    p.add_argument("--landing-wind", type=float, default=None, metavar="MPS",
-                   help="mean wind of the landing runs (default: the landing scenario's own, 1.5 m/s with turbulence)")
-    p.add_argument("--part", choices=["all", "tracking", "landing"], default="all",
-                   help="run only the tracking or only the landing part (default all)")
-    p.add_argument("--quick", action="store_true",
-                   help="10 landing runs, 20 s of tracking at 5.6 m/s with the gust gains")
-    p.add_argument("--mavlink", action="store_true", help="fly every run over MAVLink on loopback")
-    p.add_argument("--jobs", type=int, default=1, metavar="N", help="worker processes (default 1)")
-    p.add_argument("--results", default=None, metavar="FILE.jsonl",
-                   help="append one JSON line per finished run to FILE (for --resume / merging)")
-    p.add_argument("--resume", action="store_true",
-                   help="skip the runs already in --results (same protocol and seed) and report over all")
-    p.add_argument("--report-only", action="store_true",
-                   help="fly nothing: report over the runs in --results (implies --resume; missing runs listed)")
-    p.add_argument("--skip-takeoff-render", action="store_true",
-                   help="landing runs: no events while PX4 climbs on its own (faster; acquisition from cold)")
+@dataclass(frozen=True)
+class ControlProtocol:
+    """The options of one ``eval control`` protocol (the command line's flags, same names and defaults)."""
+
+    runs: int = 100
+    duration: float = 60.0
+    winds: str = "4.5,5.6,6.7"
+    track_s: float = 4.0
+    seed: int = 0
+    scenario: str = "wind"
+    landing_scenario: str = "takeoff-land"
+    gains: str = "field,wind,gust"
+    landing_gains: str = "wind"
+    landing_wind: float | None = None
+    part: str = "all"
+    quick: bool = False
+    mavlink: bool = False
+    jobs: int = 1
+    results: str | None = None
+    resume: bool = False
+    report_only: bool = False
+    skip_takeoff_render: bool = False
 
 
 def _config(gains: str):
@@ -210,47 +198,48 @@ def _execute(jobs: list[dict], n_jobs: int, sink) -> list[dict]:
     return done
 
 
-def run(args) -> Report:
+def report(opt: ControlProtocol = ControlProtocol()) -> Report:
+    """Fly (or read back from ``opt.results``) the tracking and landing runs and tabulate them."""
     from ..control.controller import GAIN_PRESETS
     from ..errors import InputError
 
-    runs = 10 if args.quick else args.runs
-    dur = 20.0 if args.quick else args.duration
+    runs = 10 if opt.quick else opt.runs
+    dur = 20.0 if opt.quick else opt.duration
     try:
-        winds = [5.6] if args.quick else [float(w) for w in str(args.winds).split(",") if w.strip()]
+        winds = [5.6] if opt.quick else [float(w) for w in str(opt.winds).split(",") if w.strip()]
     except ValueError:
-        raise InputError(f"--winds must be comma-separated numbers, got {args.winds!r}") from None
-    gains = ["gust"] if args.quick else [g.strip() for g in str(args.gains).split(",") if g.strip()]
-    for g in gains + [args.landing_gains]:
+        raise InputError(f"--winds must be comma-separated numbers, got {opt.winds!r}") from None
+    gains = ["gust"] if opt.quick else [g.strip() for g in str(opt.gains).split(",") if g.strip()]
+    for g in gains + [opt.landing_gains]:
         if g not in GAIN_PRESETS:
             raise InputError(f"unknown gain preset {g!r}; choose from {', '.join(GAIN_PRESETS)}")
-    part = getattr(args, "part", "all")
+    part = opt.part
     if runs < 0 or not dur > 0 or (part != "landing" and not winds):
         raise InputError("--runs must be >= 0, --duration > 0 and --winds non-empty")
-    n_jobs = int(getattr(args, "jobs", 1))
+    n_jobs = int(opt.jobs)
     if n_jobs < 1:
         raise InputError(f"--jobs must be >= 1, got {n_jobs}")
-    results_path = getattr(args, "results", None)
-    resume = bool(getattr(args, "resume", False))
-    report_only = bool(getattr(args, "report_only", False))
+    results_path = opt.results
+    resume = bool(opt.resume)
+    report_only = bool(opt.report_only)
     if (resume or report_only) and not results_path:
         raise InputError("--resume / --report-only need --results FILE.jsonl")
     resume = resume or report_only
-    skip_takeoff = bool(getattr(args, "skip_takeoff_render", False))
+    skip_takeoff = bool(opt.skip_takeoff_render)
 
     jobs: list[dict] = []
     if part in ("all", "tracking"):
         for g in gains:
             for i, w in enumerate(winds):
-                jobs.append({"kind": "tracking", "scenario": args.scenario, "seed": args.seed + i, "gains": g,
+                jobs.append({"kind": "tracking", "scenario": opt.scenario, "seed": opt.seed + i, "gains": g,
                              "wind_mps": float(w), "duration_s": float(dur), "track_s": None,
-                             "mavlink": bool(args.mavlink), "skip_takeoff_render": None})
+                             "mavlink": bool(opt.mavlink), "skip_takeoff_render": None})
     if part in ("all", "landing"):
         for k in range(runs):
-            jobs.append({"kind": "landing", "scenario": args.landing_scenario, "seed": args.seed + 1000 + k,
-                         "gains": args.landing_gains,
-                         "wind_mps": None if args.landing_wind is None else float(args.landing_wind),
-                         "duration_s": None, "track_s": float(args.track_s), "mavlink": bool(args.mavlink),
+            jobs.append({"kind": "landing", "scenario": opt.landing_scenario, "seed": opt.seed + 1000 + k,
+                         "gains": opt.landing_gains,
+                         "wind_mps": None if opt.landing_wind is None else float(opt.landing_wind),
+                         "duration_s": None, "track_s": float(opt.track_s), "mavlink": bool(opt.mavlink),
                          "skip_takeoff_render": skip_takeoff})
     wanted = {_key(j): j for j in jobs}
     have: dict[tuple, dict] = {}
@@ -284,11 +273,11 @@ def run(args) -> Report:
         else:
             by_key[_key(rec)] = rec
     recs = [by_key.get(_key(j)) for j in jobs]
-    return _report(args, dur, winds, gains, runs, jobs, recs, failed, time.perf_counter() - wall0, n_jobs,
+    return _report(opt, dur, winds, gains, runs, jobs, recs, failed, time.perf_counter() - wall0, n_jobs,
                    len(have))
 
 
-def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_resumed) -> Report:
+def _report(opt: ControlProtocol, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_resumed) -> Report:
     rep = Report("evperiscope eval control: closed-loop tracking and landing")
     n_nan = n_bad = worst_hover = 0
     for r in recs:
@@ -325,10 +314,10 @@ def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_r
                 "max_time_to_land_s": float(ttl_f.max()) if ttl_f.size else float("nan"),
                 "median_wall_s_per_run": float(np.median(wall_runs)) if wall_runs.size else float("nan"),
                 "aborts": int(sum(r["aborts"] for r in flown))}
-        wdesc = "the scenario's wind" if args.landing_wind is None else f"{args.landing_wind:g} m/s wind"
+        wdesc = "the scenario's wind" if opt.landing_wind is None else f"{opt.landing_wind:g} m/s wind"
         of = f"{len(flown)} of {runs}" if len(flown) < runs else f"{runs}"
-        lt = rep.table(f"{of} seeded takeoff-track-land runs ({args.landing_scenario}, {wdesc}, "
-                       f"{args.landing_gains} gains; capture: error < {CAPTURE_M} m)",
+        lt = rep.table(f"{of} seeded takeoff-track-land runs ({opt.landing_scenario}, {wdesc}, "
+                       f"{opt.landing_gains} gains; capture: error < {CAPTURE_M} m)",
                        ["success", "rate", "median err (m)", "p90 err (m)", "max err (m)",
                         "median time to land (s)", "max time to land (s)", "target met"])
         met = len(flown) == runs and land["success_rate"] >= 0.99 and land["median_error_m"] < 0.03
@@ -347,7 +336,7 @@ def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_r
                    ["NaN commands", "out-of-limit commands", "worst hover latency (windows)"])
     ct.add(n_nan, n_bad, worst_hover)
     n_tr = sum(j["kind"] == "tracking" for j in jobs)
-    flown_now = "report only, nothing flown" if getattr(args, "report_only", False) else \
+    flown_now = "report only, nothing flown" if opt.report_only else \
         f"wall time {wall:.1f} s on this machine, {n_jobs} job(s)"
     rep.notes.append(f"{flown_now} ({n_tr} tracking runs, {len(jobs) - n_tr} landing runs; "
                      f"{n_resumed} taken from --results)")
@@ -357,7 +346,7 @@ def _report(args, dur, winds, gains, runs, jobs, recs, failed, wall, n_jobs, n_r
                      "tracking from 3 s after the hand-over; touchdown error = horizontal distance of the UAV "
                      "body origin from the camera axis (pad centre) when the vehicle reports landed; events "
                      "are not rendered after the land command (PX4 lands on its own)"
-                     + (", nor during PX4's takeoff" if getattr(args, "skip_takeoff_render", False) else ""))
+                     + (", nor during PX4's takeoff" if opt.skip_takeoff_render else ""))
     rep.data = {"tracking": tracking, "landing": land, "landing_runs": [r for r in lrecs if r is not None],
                 "n_nan_commands": n_nan, "n_out_of_limit_commands": n_bad,
                 "worst_hover_latency_windows": worst_hover, "wall_s": wall, "failed_runs": failed}

@@ -57,36 +57,7 @@ from ..sim.world import (HIT_GRASS, ORCHARD_FIELD_MARGIN_M, ORCHARD_OUTER_ROWS, 
                          _sdf_ellipsoid, _sdf_trunk, orchard_world)
 from ..sim.world_sensors import LIDAR_MODELS, LidarOdometry, UgvLidar, ugv_camera_sensor, uav_depth_sensor
 
-HELP = "orchard mapping: occupied volume of UGV LiDAR / UGV camera / periscope, precision and recall vs truth"
-
 PAPER_M3 = {"UGV LiDAR": 421.82, "UGV Camera": 146.13, "EVPeriscope": 314.25}
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise and UAV motion (default 0)")
-    p.add_argument("--rate", type=float, default=5.0, help="depth camera integration rate, Hz (default 5)")
-    p.add_argument("--stride", type=int, default=2, help="integrate every n-th depth pixel in u and v (default 2)")
-    p.add_argument("--lidar", default="vlp16,os0-128",
-                   help="comma-separated UGV LiDAR models, each mapped on its own (default vlp16,os0-128; "
-                        f"choices {', '.join(LIDAR_MODELS)})")
-    p.add_argument("--lidar-rate", type=float, default=None,
-                   help="LiDAR sweep rate, Hz (default: each model's own, 10)")
-    p.add_argument("--voxel", type=float, default=0.1, help="voxel size, m (default 0.1)")
-    p.add_argument("--speed", type=float, default=0.8, help="UGV speed, m/s (default 0.8)")
-    p.add_argument("--ugv-pose", choices=("truth", "lio"), default="truth",
-                   help="UGV pose the maps are registered with: truth (default: isolates what each sensor sees) or "
-                        "lio (the UGV's LiDAR odometry model)")
-    p.add_argument("--rrd", metavar="FILE.rrd", default=None,
-                   help="record the periscope map through the Rerun bridge: height-coloured voxel tiles sent "
-                        "incrementally, the depth frustum, UAV and UGV poses and trajectories")
-    p.add_argument("--rrd-map", choices=REGISTRATIONS, default="fixed",
-                   help="which periscope registration --rrd records (default fixed)")
-    p.add_argument("--outer-rows", type=int, default=ORCHARD_OUTER_ROWS,
-                   help=f"orchard rows beyond the mapped four on each side (default {ORCHARD_OUTER_ROWS}: the block "
-                        "reaches past the LiDAR's range; 0 = the earlier 4-row block)")
-    p.add_argument("--field-margin", type=float, default=ORCHARD_FIELD_MARGIN_M,
-                   help=f"how far the grass field reaches beyond the mapped block, m (default {ORCHARD_FIELD_MARGIN_M:g};"
-                        " 0 = the field ends at the area of interest, as before)")
 
 
 def lidar_label(name: str) -> str:
@@ -199,11 +170,7 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
     sensors = {lidar_label(n): UgvLidar.model(n, seed=seed) for n in lidars}
     ugvcam = ugv_camera_sensor(seed=seed + 1)
     uavcam = uav_depth_sensor(seed=seed + 2)
-    motion = TrackingMotion(WindSpec(), seed=seed + 3, alt_m=alt_m)
-    est = EstimateNoise(seed=seed + 4)
-    imu = ImuAttitude(seed=seed + 5)
-    vio = VioDrift(seed=seed + 6)
-    fuser = RelPoseFuser()
+    uav = _UavRelPose(seed, alt_m)
     x0, y0, yaw0 = world.ugv_start
     ugv = Unicycle(x0, y0, yaw0)
     driver = PurePursuit(world.drive_path, speed_mps=speed_mps, lookahead_m=1.0)
@@ -214,67 +181,130 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
     k = 0
     n_frames = 0
     n_lidar = {n: 0 for n in sensors}
-    lio = LidarOdometry(rate_hz=10.0, seed=seed + 7) if ugv_pose == "lio" else None
-    every_lio = max(1, int(round(1.0 / (10.0 * dt))))
-    T_reg = None
-    lio_err = []
-    frac = 1.0
+    reg = _Registration(ugv_pose, seed, dt)
     while not driver.done(ugv.pose) and k < 200_000 and (max_steps is None or k < max_steps):
         ugv.step(dt, driver.command(ugv.pose))
         T_w_ugv = ugv.T_world_ugv
-        T_cb_true = motion.step(dt, T_w_ugv)
-        T_cb_est = est.step(dt, T_cb_true)
-        imu_rp = imu.step(dt, T_cb_true)
-        T_o_uav = vio.step(dt, T_w_ugv @ T_UGV_EVCAM @ T_cb_true)
-        T_cb_fused = fuser.step(dt, T_w_ugv, T_cb_est, T_o_uav)
+        T_cbs, imu_rp = uav.step(dt, T_w_ugv)
         t0 = time.perf_counter()
-        scans = {}
-        for n, L in sensors.items():
-            if k % every_lidar[n] == 0:
-                scans[n] = L.scan(world, T_w_ugv)
-        if lio is not None:
-            if scans:
-                _, _, h, cls = next(iter(scans.values()))
-                frac = float(np.mean(h & (cls != HIT_GRASS)))
-            if k % every_lio == 0 or T_reg is None:
-                T_reg = lio.update(T_w_ugv, frac)
-            lio_err.append(float(np.hypot(*(T_reg[:2, 3] - T_w_ugv[:2, 3]))))
-        # correction from the true UGV pose to the one the maps are registered with
-        C = np.eye(4) if lio is None else T_reg @ np.linalg.inv(T_w_ugv)
-        for n, (o, e, h, _) in scans.items():
-            e_reg = e @ C[:3, :3].T + C[:3, 3]
-            maps[n].integrate_rays(C[:3, :3] @ o + C[:3, 3], e_reg, h, max_range_m=sensors[n].max_range_m)
-            clouds[n].add(e_reg[h])  # every return is within the LiDAR's range (no-return rays are not hits)
+        scans = {n: L.scan(world, T_w_ugv) for n, L in sensors.items() if k % every_lidar[n] == 0}
+        C = reg.correction(k, scans, T_w_ugv)
+        for n, scan in scans.items():
+            _integrate_scan(scan, C, maps[n], clouds[n], sensors[n].max_range_m)
             n_lidar[n] += 1
         T_w_reg = C @ T_w_ugv
         t1 = time.perf_counter()
         if k % every == 0:
             n_frames += 1
             d, T_cam = ugvcam.render(world, T_w_ugv)
-            maps["UGV Camera"].integrate_depth(d, ugvcam.cam, C @ T_cam, stride=stride)
-            clouds["UGV Camera"].add(_within(depth_points(d, ugvcam.cam, C @ T_cam, stride), C @ T_cam,
-                                             depth_range_m))
+            _integrate_frame(d, ugvcam.cam, C @ T_cam, maps["UGV Camera"], clouds["UGV Camera"], stride,
+                             depth_range_m)
             t2 = time.perf_counter()
-            T_true_depth = depthcam_in_world(T_w_ugv, T_cb_true)
-            d, _ = uavcam.render(world, T_true_depth @ np.linalg.inv(uavcam.T_mount_cam))
-            for kind in REGISTRATIONS:
-                T_cb = registration_pose(kind, T_cb_true, T_cb_fused if kind == "fused" else T_cb_est, imu_rp,
-                                         alt_m)
-                T_dc = depthcam_in_world(T_w_reg, T_cb)
-                st = maps[f"EVPeriscope ({kind})"].integrate_depth(d, uavcam.cam, T_dc, stride=stride)
-                clouds[f"EVPeriscope ({kind})"].add(_within(depth_points(d, uavcam.cam, T_dc, stride), T_dc,
-                                                            depth_range_m))
-                if observer is not None and kind == observe_map:
-                    observer({"t_s": k * dt, "T_world_uav": T_w_ugv @ T_UGV_EVCAM @ T_cb_true,
-                              "T_world_ugv": T_w_ugv, "depth": d, "camera": uavcam.cam,
-                              "T_uav_depthcam": uavcam.T_mount_cam, "map": maps[f"EVPeriscope ({kind})"],
-                              "stats": st, "T_cam_body": T_cb_true, "T_cam_body_est": T_cb})
+            _periscope_frame(world, uavcam, maps, clouds, T_w_ugv, T_w_reg, T_cbs, imu_rp, alt_m, stride,
+                             depth_range_m, observer, observe_map, k * dt)
             t3 = time.perf_counter()
             timings["camera"] += t2 - t1
             timings["periscope"] += t3 - t2
         timings["lidar"] += t1 - t0
         k += 1
-    ref = maps[names[0]]
+    out, n_surface, n_tree = _score(world, maps, clouds, voxel_m)
+    out["_meta"] = {"frames": n_frames, "lidar_scans": n_lidar, "drive_s": k * dt, "timings_s": timings,
+                    "ugv_pose": ugv_pose, "n_trees": len(world.trees), "area_of_interest": tuple(world.bounds),
+                    "lio_rmse_m": float(np.sqrt(np.mean(np.square(reg.err)))) if reg.err else None,
+                    "truth_surface_voxels": n_surface, "tree_surface_voxels": n_tree,
+                    "lidars": {lidar_label(n): _lidar_meta(n, L, lidar_rate_hz) for n, L in zip(lidars, sensors.values())}}
+    out["maps"] = maps
+    out["clouds"] = clouds
+    return out
+
+
+def _lidar_meta(model: str, L: UgvLidar, rate_hz: float | None) -> dict:
+    return {"model": model, "beams": L.n_beams, "columns": L.n_columns, "vfov_half_deg": L.vfov_half_deg,
+            "max_range_m": L.max_range_m, "rate_hz": rate_hz or L.rate_hz, "height_m": float(L.T_ugv_lidar[2, 3])}
+
+
+class _UavRelPose:
+    """The UAV's true motion about its setpoint in wind, EVPeriscope's estimate, IMU attitude, VIO and fusion."""
+
+    def __init__(self, seed: int, alt_m: float):
+        self.motion = TrackingMotion(WindSpec(), seed=seed + 3, alt_m=alt_m)
+        self.est = EstimateNoise(seed=seed + 4)
+        self.imu = ImuAttitude(seed=seed + 5)
+        self.vio = VioDrift(seed=seed + 6)
+        self.fuser = RelPoseFuser()
+
+    def step(self, dt: float, T_w_ugv: np.ndarray):
+        """((true, estimated, fused) ``T_cam_body``, IMU roll/pitch) after ``dt``."""
+        T_cb_true = self.motion.step(dt, T_w_ugv)
+        T_cb_est = self.est.step(dt, T_cb_true)
+        imu_rp = self.imu.step(dt, T_cb_true)
+        T_o_uav = self.vio.step(dt, T_w_ugv @ T_UGV_EVCAM @ T_cb_true)
+        T_cb_fused = self.fuser.step(dt, T_w_ugv, T_cb_est, T_o_uav)
+        return (T_cb_true, T_cb_est, T_cb_fused), imu_rp
+
+
+def _integrate_scan(scan, C: np.ndarray, m: VoxelMap, cloud: VoxelSet, max_range_m: float) -> None:
+    """A LiDAR sweep, moved by the registration correction ``C``, into its map and its cloud."""
+    o, e, h, _ = scan
+    e_reg = e @ C[:3, :3].T + C[:3, 3]
+    m.integrate_rays(C[:3, :3] @ o + C[:3, 3], e_reg, h, max_range_m=max_range_m)
+    cloud.add(e_reg[h])  # every return is within the LiDAR's range (no-return rays are not hits)
+
+
+def _integrate_frame(d, cam, T_cam: np.ndarray, m: VoxelMap, cloud: VoxelSet, stride: int, depth_range_m: float):
+    """A depth frame into its map and its cloud."""
+    st = m.integrate_depth(d, cam, T_cam, stride=stride)
+    cloud.add(_within(depth_points(d, cam, T_cam, stride), T_cam, depth_range_m))
+    return st
+
+
+class _Registration:
+    """The UGV pose the maps are registered with: the truth, or (``lio``) the UGV's LiDAR odometry model."""
+
+    def __init__(self, ugv_pose: str, seed: int, dt: float):
+        self.lio = LidarOdometry(rate_hz=10.0, seed=seed + 7) if ugv_pose == "lio" else None
+        self.every = max(1, int(round(1.0 / (10.0 * dt))))
+        self.T_reg = None
+        self.err: list[float] = []
+        self.frac = 1.0
+
+    def correction(self, k: int, scans: dict, T_w_ugv: np.ndarray) -> np.ndarray:
+        """The correction from the true UGV pose to the registered one at step ``k`` (identity for truth)."""
+        if self.lio is None:
+            return np.eye(4)
+        if scans:
+            _, _, h, cls = next(iter(scans.values()))
+            self.frac = float(np.mean(h & (cls != HIT_GRASS)))
+        if k % self.every == 0 or self.T_reg is None:
+            self.T_reg = self.lio.update(T_w_ugv, self.frac)
+        self.err.append(float(np.hypot(*(self.T_reg[:2, 3] - T_w_ugv[:2, 3]))))
+        return self.T_reg @ np.linalg.inv(T_w_ugv)
+
+
+def _periscope_frame(world, uavcam, maps, clouds, T_w_ugv, T_w_reg, T_cbs, imu_rp, alt_m, stride, depth_range_m,
+                     observer, observe_map, t_s) -> None:
+    """One UAV depth frame integrated into the periscope map of every registration.
+
+    ``T_cbs``: the true, estimated and fused ``T_cam_body``; ``observer`` sees the map of ``observe_map``.
+    """
+    T_cb_true, T_cb_est, T_cb_fused = T_cbs
+    T_true_depth = depthcam_in_world(T_w_ugv, T_cb_true)
+    d, _ = uavcam.render(world, T_true_depth @ np.linalg.inv(uavcam.T_mount_cam))
+    for kind in REGISTRATIONS:
+        T_cb = registration_pose(kind, T_cb_true, T_cb_fused if kind == "fused" else T_cb_est, imu_rp, alt_m)
+        T_dc = depthcam_in_world(T_w_reg, T_cb)
+        st = _integrate_frame(d, uavcam.cam, T_dc, maps[f"EVPeriscope ({kind})"], clouds[f"EVPeriscope ({kind})"],
+                              stride, depth_range_m)
+        if observer is not None and kind == observe_map:
+            observer({"t_s": t_s, "T_world_uav": T_w_ugv @ T_UGV_EVCAM @ T_cb_true,
+                      "T_world_ugv": T_w_ugv, "depth": d, "camera": uavcam.cam,
+                      "T_uav_depthcam": uavcam.T_mount_cam, "map": maps[f"EVPeriscope ({kind})"],
+                      "stats": st, "T_cam_body": T_cb_true, "T_cam_body_est": T_cb})
+
+
+def _score(world: World, maps: dict, clouds: dict, voxel_m: float) -> tuple[dict, int, int]:
+    """Metrics of every map and cloud against the true world; also the true surface and tree voxel counts."""
+    ref = next(iter(maps.values()))
     half = 0.5 * np.sqrt(3) * voxel_m
     truth_occ = _surface(world, ref, half, signed=True)
     tree_surface = _surface(world, ref, half, ground=False, grass=False)
@@ -298,18 +328,7 @@ def run_orchard(seed: int = 0, rate_hz: float = 5.0, voxel_m: float = 0.1, speed
         in_area = clouds[n].occupied_in(m)
         out[n]["points_tree_recall"] = float(np.count_nonzero(in_area & tree_surface) / max(1, tree_surface.sum()))
         out[n]["points_surface_recall"] = float(np.count_nonzero(in_area & all_surface) / max(1, all_surface.sum()))
-    out["_meta"] = {"frames": n_frames, "lidar_scans": n_lidar, "drive_s": k * dt, "timings_s": timings,
-                    "ugv_pose": ugv_pose, "n_trees": len(world.trees), "area_of_interest": tuple(world.bounds),
-                    "lio_rmse_m": float(np.sqrt(np.mean(np.square(lio_err)))) if lio_err else None,
-                    "truth_surface_voxels": int(all_surface.sum()), "tree_surface_voxels": int(tree_surface.sum()),
-                    "lidars": {lidar_label(n): {"model": n, "beams": L.n_beams, "columns": L.n_columns,
-                                                "vfov_half_deg": L.vfov_half_deg, "max_range_m": L.max_range_m,
-                                                "rate_hz": lidar_rate_hz or L.rate_hz,
-                                                "height_m": float(L.T_ugv_lidar[2, 3])}
-                               for n, L in zip(lidars, sensors.values())}}
-    out["maps"] = maps
-    out["clouds"] = clouds
-    return out
+    return out, int(all_surface.sum()), int(tree_surface.sum())
 
 
 def _within(pts: np.ndarray, T_world_cam: np.ndarray, max_range_m: float) -> np.ndarray:
@@ -396,53 +415,39 @@ ORDER = ("UGV Camera", "EVPeriscope (fixed)", "EVPeriscope (estimated)", "EVPeri
          "EVPeriscope (estimated-6dof)", "EVPeriscope (truth)")
 
 
-def run(args) -> Report:
-    lidars = tuple(n.strip() for n in str(args.lidar).split(",") if n.strip())
+def report(seed: int = 0, rate_hz: float = 5.0, stride: int = 2, lidar: str = "vlp16,os0-128",
+           lidar_rate_hz: float | None = None, voxel_m: float = 0.1, speed_mps: float = 0.8, ugv_pose: str = "truth",
+           rrd: str | None = None, rrd_map: str = "fixed", outer_rows: int = ORCHARD_OUTER_ROWS,
+           field_margin_m: float = ORCHARD_FIELD_MARGIN_M) -> Report:
+    """Map the orchard row with every sensor (:func:`run_orchard`) and tabulate volume and accuracy.
+
+    ``lidar``: comma-separated :data:`~evperiscope.sim.world_sensors.LIDAR_MODELS`; ``rrd``: record the
+    periscope map of registration ``rrd_map`` through the Rerun bridge.
+    """
+    lidars = tuple(n.strip() for n in str(lidar).split(",") if n.strip())
     bad = [n for n in lidars if n not in LIDAR_MODELS]
     if bad:
         raise InputError(f"unknown LiDAR model {bad[0]!r}; choose from: {', '.join(LIDAR_MODELS)}")
     feed = None
-    if args.rrd:
+    if rrd:
         from ..viz.map_logger import MapFeed  # viz only when asked
         from ..viz.rerun_bridge import RerunObserver
 
-        feed = MapFeed(RerunObserver(args.rrd, image_every=10),
-                       name=f"mapping orchard (periscope, {args.rrd_map} registration)")
+        feed = MapFeed(RerunObserver(rrd, image_every=10),
+                       name=f"mapping orchard (periscope, {rrd_map} registration)")
     try:
-        res = run_orchard(seed=args.seed, rate_hz=args.rate, voxel_m=args.voxel, speed_mps=args.speed,
-                          lidar_rate_hz=args.lidar_rate, stride=args.stride, lidars=lidars,
-                          observer=feed.observer if feed else None, observe_map=args.rrd_map,
-                          ugv_pose=args.ugv_pose, outer_rows=args.outer_rows, field_margin_m=args.field_margin)
+        res = run_orchard(seed=seed, rate_hz=rate_hz, voxel_m=voxel_m, speed_mps=speed_mps,
+                          lidar_rate_hz=lidar_rate_hz, stride=stride, lidars=lidars,
+                          observer=feed.observer if feed else None, observe_map=rrd_map,
+                          ugv_pose=ugv_pose, outer_rows=outer_rows, field_margin_m=field_margin_m)
     finally:
         if feed is not None:
             feed.close()
     res.pop("maps")
     res.pop("clouds")
     meta = res.pop("_meta")
-    rep = Report(f"evperiscope eval mapping: orchard row, {args.voxel:g} m voxels")
-    t = rep.table("Volume mapped (the paper's table) and accuracy against the true world",
-                  ["method", "volume_m3", "paper_m3", "tree_m3", "crown_top_m3", "floor_m3", "floor_area_m2",
-                   "floor_voxels_per_column", "precision", "tree_recall", "surface_recall"])
-    for n in [lidar_label(x) for x in lidars] + list(ORDER):
-        r = res[n]
-        paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
-                             ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
-        t.add(n, r["volume_m3"], paper, r["tree_m3"], r["crown_top_m3"], r["floor_m3"], r["floor_area_m2"],
-              _per_column(r["floor_m3"], r["floor_area_m2"], args.voxel), r["precision"], r["tree_recall"],
-              r["surface_recall"])
-    t2 = rep.table("Voxelized returns (the paper's protocol: each method's registered returns voxelized at 0.1 m, "
-                   "no carving, no area clipping)",
-                   ["method", "volume_m3", "paper_m3", "tree_m3", "crown_top_m3", "floor_m3", "floor_area_m2",
-                    "floor_voxels_per_column", "floor_depth_m", "precision", "in_area_m3", "in_area_precision",
-                    "tree_recall", "surface_recall", "beyond_area_m3", "reach_99pct_m"])
-    for n in [lidar_label(x) for x in lidars] + list(ORDER):
-        r = res[n]
-        paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
-                             ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
-        t2.add(n, r["points_m3"], paper, r["points_tree_m3"], r["points_crown_top_m3"], r["points_floor_m3"],
-               r["points_floor_area_m2"], _per_column(r["points_floor_m3"], r["points_floor_area_m2"], args.voxel),
-               r["points_floor_depth_m"], r["points_precision"], r["points_aoi_m3"], r["points_aoi_precision"],
-               r["points_tree_recall"], r["points_surface_recall"], r["points_beyond_m3"], r["points_reach_m"])
+    rep = Report(f"evperiscope eval mapping: orchard row, {voxel_m:g} m voxels")
+    _volume_tables(rep, res, lidars, voxel_m)
     cam = res["UGV Camera"]["volume_m3"]
     ratios = {k: res[f"EVPeriscope ({k})"]["volume_m3"] / cam if cam else float("nan")
               for k in ("fixed", "estimated", "fused")}
@@ -454,8 +459,8 @@ def run(args) -> Report:
         rep.notes.append(f"{n}: {L['beams']} channels over +-{L['vfov_half_deg']:g} deg, {L['columns']} per turn, "
                          f"{L['max_range_m']:g} m, {L['rate_hz']:g} Hz, {L['height_m']:.2f} m above the ground "
                          f"({meta['lidar_scans'][n]} sweeps)")
-    rep.notes.append(f"world: orchard block of {meta['n_trees']} trees ({args.outer_rows} rows beyond the mapped four on "
-                     f"each side), grass field {args.field_margin:g} m beyond the area of interest "
+    rep.notes.append(f"world: orchard block of {meta['n_trees']} trees ({outer_rows} rows beyond the mapped four on "
+                     f"each side), grass field {field_margin_m:g} m beyond the area of interest "
                      f"{meta['area_of_interest']} (the carved maps cover that area only)")
     rep.notes.append("voxelized returns: in_area = inside the carved maps' box, beyond_area = outside it; "
                      "tree/surface recall as for the carved map, from the voxels in the area; "
@@ -466,11 +471,38 @@ def run(args) -> Report:
                      "volume - tree - floor = false positives")
     pose_txt = ("the UGV's true pose" if meta["ugv_pose"] == "truth" else
                 f"the UGV's LiDAR odometry (model; position RMSE {meta['lio_rmse_m']:.3f} m)")
-    rep.notes.append(f"{meta['frames']} depth frames per camera at {args.rate:g} Hz (pixel stride {args.stride}) over a "
+    rep.notes.append(f"{meta['frames']} depth frames per camera at {rate_hz:g} Hz (pixel stride {stride}) over a "
                      f"{meta['drive_s']:.1f} s drive; all maps use {pose_txt}; the relative-pose estimate is a "
                      "Table-I-sized noise model (not the event pipeline); the UAV tilts into 12.5 mph wind")
-    if args.rrd:
-        rep.notes.append(f"periscope map ({args.rrd_map}) recorded to {args.rrd}")
+    if rrd:
+        rep.notes.append(f"periscope map ({rrd_map}) recorded to {rrd}")
     rep.data = {"methods": res, "meta": meta, "ratio_periscope_over_camera": ratios,
                 "targets": {"ratio_min": 2.0, "precision_min": 0.9}}
     return rep
+
+
+def _volume_tables(rep: Report, res: dict, lidars, voxel_m: float) -> None:
+    """The carved maps' and the voxelized returns' tables, one row per method."""
+    t = rep.table("Volume mapped (the paper's table) and accuracy against the true world",
+                  ["method", "volume_m3", "paper_m3", "tree_m3", "crown_top_m3", "floor_m3", "floor_area_m2",
+                   "floor_voxels_per_column", "precision", "tree_recall", "surface_recall"])
+    for n in [lidar_label(x) for x in lidars] + list(ORDER):
+        r = res[n]
+        paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
+                             ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
+        t.add(n, r["volume_m3"], paper, r["tree_m3"], r["crown_top_m3"], r["floor_m3"], r["floor_area_m2"],
+              _per_column(r["floor_m3"], r["floor_area_m2"], voxel_m), r["precision"], r["tree_recall"],
+              r["surface_recall"])
+    t2 = rep.table("Voxelized returns (the paper's protocol: each method's registered returns voxelized at 0.1 m, "
+                   "no carving, no area clipping)",
+                   ["method", "volume_m3", "paper_m3", "tree_m3", "crown_top_m3", "floor_m3", "floor_area_m2",
+                    "floor_voxels_per_column", "floor_depth_m", "precision", "in_area_m3", "in_area_precision",
+                    "tree_recall", "surface_recall", "beyond_area_m3", "reach_99pct_m"])
+    for n in [lidar_label(x) for x in lidars] + list(ORDER):
+        r = res[n]
+        paper = PAPER_M3.get("EVPeriscope" if n == "EVPeriscope (fixed)" else
+                             ("UGV LiDAR" if n == lidar_label("os0-128") else n), float("nan"))
+        t2.add(n, r["points_m3"], paper, r["points_tree_m3"], r["points_crown_top_m3"], r["points_floor_m3"],
+               r["points_floor_area_m2"], _per_column(r["points_floor_m3"], r["points_floor_area_m2"], voxel_m),
+               r["points_floor_depth_m"], r["points_precision"], r["points_aoi_m3"], r["points_aoi_precision"],
+               r["points_tree_recall"], r["points_surface_recall"], r["points_beyond_m3"], r["points_reach_m"])
