@@ -22,6 +22,9 @@ from .occupancy import VoxelMap
 
 @dataclass(frozen=True)
 class GridConfig:
+    """The 2.5D cost grid's height bands and inflation (separate from :class:`~evperiscope.config.Config`
+    like :class:`~evperiscope.mapping.occupancy.MapConfig`: the navigation experiments plan, ``run`` does not)."""
+
     ground_z_m: float = 0.0
     obstacle_min_z_m: float = 1.3
     """Lowest height of an obstacle voxel: above the tall grass (about 1.0-1.1 m)."""

@@ -37,6 +37,10 @@ from ..errors import ConfigError, InputError
 
 @dataclass(frozen=True)
 class MapConfig:
+    """The log-odds voxel map's resolution, sensor model and limits (separate from
+    :class:`~evperiscope.config.Config`, which configures the ``run`` loop: only the mapping experiments
+    and benchmarks build maps)."""
+
     voxel_m: float = 0.1
     logodds_hit: float = 0.85
     """Log-odds added to an endpoint voxel (p = 0.7)."""

@@ -24,6 +24,9 @@ from .tracker import Trajectory
 
 @dataclass(frozen=True)
 class PrimitiveConfig:
+    """The motion-primitive planner's limits and costs (separate from :class:`~evperiscope.config.Config`
+    like :class:`~evperiscope.mapping.occupancy.MapConfig`: the navigation experiments plan, ``run`` does not)."""
+
     max_speed_mps: float = 0.8
     max_curvature_per_m: float = 1.5
     max_yaw_rate_radps: float = 1.2

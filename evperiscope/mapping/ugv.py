@@ -25,6 +25,9 @@ class UgvCommand:
 
 @dataclass(frozen=True)
 class UgvParams:
+    """The UGV's footprint and motion limits: a vehicle model, not user configuration (not in
+    :class:`~evperiscope.config.Config`)."""
+
     radius_m: float = 0.35
     """Footprint radius (a Go2-W is about 0.7 m long)."""
     max_speed_mps: float = 1.0
