@@ -71,3 +71,15 @@ def test_report_only_flies_nothing_and_counts_the_missing_runs(tmp_path):
     assert rep.tables[0].title.startswith("2 of 4 seeded")
     assert rep.tables[0].rows[0][-1] == "no"  # the target is never met with runs missing
     assert "0 landing runs" not in rep.notes[0] and "2 taken from --results" in rep.notes[0]
+
+
+def test_the_command_line_defaults_are_the_protocol_defaults():
+    import dataclasses
+
+    from evperiscope.eval.control import ControlProtocol
+
+    p = argparse.ArgumentParser()
+    ev.add_arguments(p)
+    a = p.parse_args([])
+    assert {f.name: getattr(a, f.name) for f in dataclasses.fields(ControlProtocol)} == \
+        dataclasses.asdict(ControlProtocol())
