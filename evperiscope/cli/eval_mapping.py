@@ -34,10 +34,10 @@ def add_arguments(p) -> None:
                    help="which periscope registration --rrd records (default fixed)")
     p.add_argument("--outer-rows", type=int, default=ORCHARD_OUTER_ROWS,
                    help=f"orchard rows beyond the mapped four on each side (default {ORCHARD_OUTER_ROWS}: the block "
-                        "reaches past the LiDAR's range; 0 = the earlier 4-row block)")
+                        "reaches past the LiDAR's range; 0 = only the four mapped rows)")
     p.add_argument("--field-margin", type=float, default=ORCHARD_FIELD_MARGIN_M,
                    help=f"how far the grass field reaches beyond the mapped block, m (default {ORCHARD_FIELD_MARGIN_M:g};"
-                        " 0 = the field ends at the area of interest, as before)")
+                        " 0 = the field ends at the area of interest)")
 
 
 def run(args) -> Report:
