@@ -12,7 +12,8 @@ from evperiscope.config import Config
 from evperiscope.errors import InputError
 from evperiscope.estimation.attitude import (AttitudeSample, AttitudeTable, camera_gravity, gravity_in,
                                              read_attitude)
-from evperiscope.estimation.ekf import PoseEKF, gravity_hx_jac, hx, state_from_T
+from evperiscope.estimation.ekf import PoseEKF, state_from_T
+from evperiscope.estimation.measurement import gravity_hx_jac, hx
 from evperiscope.geometry import QuadGeometry, T_from_pose, pose_from_T, rot_from_euler_zyx, rot_from_rotvec, rot_z
 
 from _util import real_path

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from evperiscope.camera import default_camera
-from evperiscope.estimation.ekf import PoseEKF, T_from_state, hx, jacobian, numeric_jacobian, state_from_T
+from evperiscope.estimation.ekf import PoseEKF, T_from_state, state_from_T
+from evperiscope.estimation.measurement import hx, jacobian, numeric_jacobian
 from evperiscope.estimation.ordering import associate, order_by_geometry
 from evperiscope.estimation.pnp import first_pose, ippe_candidates, position_from_spacing
 from evperiscope.geometry import QuadGeometry, T_from_pose, pose_from_T, transform_points, wrap_angle

@@ -215,7 +215,8 @@ def test_death_buckets_hold_every_pixel_of_the_image_alive_at_once():
 def test_compiled_ekf_step_equals_filterpy():
     """One predict + update of the compiled kernels against filterpy's ExtendedKalmanFilter (the reference
     path, ``compiled=False``): same state and covariance to 1e-9, with 4 or 3 propellers and the level prior."""
-    from evperiscope.estimation.ekf import PoseEKF, hx, state_from_T
+    from evperiscope.estimation.ekf import PoseEKF, state_from_T
+    from evperiscope.estimation.measurement import hx
 
     pl = Pipeline()
     B, K = pl.config.geometry.rotor_positions_body, pl.camera.K_rect

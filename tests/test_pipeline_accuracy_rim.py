@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from evperiscope.camera import default_camera
-from evperiscope.estimation.ekf import PoseEKF, T_from_state, disc_hx, disc_jacobian, hx
+from evperiscope.estimation.ekf import PoseEKF, T_from_state
+from evperiscope.estimation.measurement import disc_hx, disc_jacobian, hx
 from evperiscope.geometry import QuadGeometry
 from evperiscope.perception.cluster import rim_circles
 

@@ -70,7 +70,7 @@ def test_far_discs_without_cut_are_unbiased():
 def test_hover_6m_rim_centres_and_range_are_unbiased():
     """Simulated 6 m hover: rim centres vs the true hubs' rim model, radial mean, and the range."""
     from evperiscope.config import load_config
-    from evperiscope.estimation.ekf import _ellipse_offsets
+    from evperiscope.estimation.measurement import _ellipse_offsets
     from evperiscope.events import Window
     from evperiscope.geometry import pose_from_T
     from evperiscope.pipeline import Pipeline

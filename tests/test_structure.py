@@ -62,7 +62,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope.runtime imports evperiscope.bench.pipeline (runtime -> bench)",
     },
     "modules over the line limit": {
-        "evperiscope/estimation/ekf.py",
         "evperiscope/eval/navigation.py",
         "evperiscope/io/codecs.py",
         "evperiscope/io/ros1.py",

@@ -9,7 +9,7 @@ own tilt (its IMU), which gives gravity in the camera frame.
 
 The measurement is the gravity direction in the UAV body frame,
 ``g_body = R_world_body^T (0, 0, -1)``, predicted by the EKF as ``R_cam_body^T g_cam``
-(:func:`~evperiscope.estimation.ekf.gravity_hx_jac`): two degrees of freedom, no yaw.
+(:func:`~evperiscope.estimation.measurement.gravity_hx_jac`): two degrees of freedom, no yaw.
 
 Here: :class:`AttitudeSample` (one stamped gravity direction), :class:`AttitudeTable`
 (a sorted table, e.g. a bag's odometry topic: 30 Hz x 10 min is 18,000 rows),
