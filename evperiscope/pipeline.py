@@ -31,9 +31,10 @@ from .estimation.ordering import associate, layout_residuals, order_by_angle, or
 from .estimation.pnp import first_pose, position_from_spacing, rims_match_pose
 from .events import Window
 from .geometry import transform_points
-from .perception.cluster import decay_view, kmeans, rim_circles
+from .perception.cluster import kmeans
 from .perception.decay import DecaySnapshot, fused_lookup, undistort_lookup
 from .perception.fastdecay import FastDecay
+from .perception.rim import decay_view, rim_circles
 from .perception.segment import PEAK_FRACTION, Segmentation, clean_roi, roi_margin
 from .perception.tracker import TrackerState, update_tracker
 

@@ -10,7 +10,7 @@ from evperiscope.camera import default_camera
 from evperiscope.estimation.ekf import PoseEKF, T_from_state
 from evperiscope.estimation.measurement import disc_hx, disc_jacobian, hx
 from evperiscope.geometry import QuadGeometry
-from evperiscope.perception.cluster import rim_circles
+from evperiscope.perception.rim import rim_circles
 
 
 def _mask_of_discs(centres, radius, hide_inner=True, shape=(240, 320)):

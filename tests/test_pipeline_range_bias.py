@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from evperiscope.perception.cluster import rim_circles
+from evperiscope.perception.rim import rim_circles
 
 
 def _far_discs(radius, centres, cut_px, dilate=True, shape=(80, 100)):

@@ -229,7 +229,7 @@ def test_run_on_a_smaller_sensor_says_the_default_model_was_scaled(capsys, tmp_p
     assert len(lines) == 1 and "calibration is 640x480 but the recording's sensor is 346x260" in lines[0]
 
 
-WARM_KERNELS = {"fastdecay": ["_kernel"], "cluster": ["_rim_fit", "_kmeanspp", "_lloyd4"],
+WARM_KERNELS = {"fastdecay": ["_kernel"], "cluster": ["_kmeanspp", "_lloyd4"], "rim": ["_rim_fit"],
                 "ekf": ["_full_update", "_gravity_update", "_predict"], "ordering": ["_associate_perm"],
                 "tracker": ["_valid_pairs"]}
 
@@ -245,10 +245,10 @@ def test_warm_up_loads_every_kernel_in_a_fresh_process():
         "import json\n"
         "from evperiscope.pipeline import Pipeline\n"
         "from evperiscope.runtime import warm_up\n"
-        "from evperiscope.perception import fastdecay, cluster, tracker\n"
+        "from evperiscope.perception import fastdecay, cluster, rim, tracker\n"
         "from evperiscope.estimation import ekf, ordering\n"
         f"K = {WARM_KERNELS!r}\n"
-        "mods = dict(fastdecay=fastdecay, cluster=cluster, tracker=tracker, ekf=ekf, ordering=ordering)\n"
+        "mods = dict(fastdecay=fastdecay, cluster=cluster, rim=rim, tracker=tracker, ekf=ekf, ordering=ordering)\n"
         "count = lambda: {m + '.' + f: len(getattr(mods[m], f).signatures) for m, fs in K.items() for f in fs}\n"
         "pl = Pipeline()\n"
         "before = count()\n"
