@@ -66,7 +66,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/io/codecs.py",
         "evperiscope/io/ros1.py",
         "evperiscope/io/ros2.py",
-        "evperiscope/perception/fastdecay.py",
         "evperiscope/sim/dynamics.py",
         "evperiscope/sim/sensor_model.py",
         "evperiscope/sim/simulator.py",

@@ -26,10 +26,8 @@ dense one. The image's state is mostly out of cache when a window starts, so the
 is the cache lines touched; the scatters prefetch the window's events (non-temporal:
 handed over by a reader, they are in main memory), the record and the accumulator of
 events ahead, and the death buckets the accumulator of the pixels ahead. The arrays
-sit in one 2 MB-aligned block. (They are *not* on huge pages here: the machine's transparent huge pages
-are in ``madvise`` mode and numpy's allocation is not advised, ``THPeligible: 0`` in smaps; backing the
-block explicitly with ``mmap`` + ``MADV_HUGEPAGE``, checked ``AnonHugePages``, measured no change, same-run
-A/B of the kernel at 1 and 20 Mev/s, session 4.)
+sit in one 2 MB-aligned block (numpy's allocation is not advised for transparent huge pages, so on
+machines with THP in ``madvise`` mode they sit on 4 kB pages).
 
 The sums are recomputed exactly at every renormalization of the accumulator
 (every ``RENORM_TAUS`` tau), which bounds float drift. Per window the cost is
@@ -42,12 +40,11 @@ import math
 
 import cv2
 import numpy as np
-from numba import njit, types
-from numba.core import cgutils
-from numba.extending import intrinsic
+from numba import njit
 
 from ..events import EVENT_DTYPE
 from .decay import RENORM_TAUS, DecaySnapshot
+from .decay_scatter import _cycles, _prefetch, _scatter, _scatter_raw
 
 RING = 1024
 """Death buckets (windows, a power of two); longer lifetimes are re-examined every RING windows."""
@@ -57,70 +54,15 @@ RAW_SUM_EVENTS_PER_PIXEL = 1
 """Windows with at least this many events per live pixel take :func:`_scatter_raw` (time weights summed
 per raw pixel first); sparser windows the direct :func:`_scatter`. Both give S to float rounding."""
 
-
-def _llvm_prefetch(rw: int, locality: int, doc: str):
-    """A numba intrinsic ``f(arr, idx)`` issuing ``llvm.prefetch`` of ``arr[idx]`` (1-d arrays) with the given
-    intent (0 read, 1 write) and temporal locality (0 none .. 3 high): a hint, no effect on results."""
-
-    def prefetch(typingctx, arr, idx):
-        sig = types.void(arr, idx)
-
-        def codegen(context, builder, signature, args):
-            from llvmlite import ir
-
-            aryty = signature.args[0]
-            ary = context.make_array(aryty)(context, builder, args[0])
-            ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1]], wraparound=False)
-            i8p = ir.IntType(8).as_pointer()
-            i32 = ir.IntType(32)
-            fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
-            fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0i8")
-            builder.call(fn, [builder.bitcast(ptr, i8p), ir.Constant(i32, rw), ir.Constant(i32, locality),
-                              ir.Constant(i32, 1)])  # 1: data cache
-            return context.get_dummy_value()
-        return sig, codegen
-
-    prefetch.__doc__ = doc
-    return intrinsic(prefetch)
-
-
-@intrinsic
-def _cycles(typingctx):
-    """The CPU's cycle counter (``llvm.readcyclecounter``: the TSC on x86), for the kernel's section timings."""
-    sig = types.int64()
-
-    def codegen(context, builder, signature, args):
-        from llvmlite import ir
-
-        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.IntType(64), []),
-                                            "llvm.readcyclecounter")
-        return builder.call(fn, [])
-    return sig, codegen
-
-
 SECTIONS = ("events pass", "births", "deaths", "threshold", "kernel")
 """What :attr:`FastDecay.section_cycles` holds per window (cycle counts of the last window): the scatter
 over the events, the running sums and new live pixels, the death bucket and the window's bucket pushes
 (births and survivors), the threshold / candidates / mask box, and the whole compiled kernel."""
 
 
-_prefetch = _llvm_prefetch(1, 3, "prefetch ``arr[idx]`` for writing, high temporal locality (the state)")
-_prefetch_stream = _llvm_prefetch(0, 0, "prefetch ``arr[idx]`` for reading, no temporal locality (the window's "
-                                        "events, read once)")
-
-
-PREFETCH_EVENTS = 192
-"""Events ahead that the scatters prefetch (one line per 4 events, non-temporal)."""
-
-PREFETCH_RECORD = 64
-PREFETCH_ACC = 24
-"""Events (raw pixels) ahead whose raw-pixel record / accumulator are prefetched in the scatters. The
-isolated pixels (sensor noise, sparse rims) miss the caches; the out-of-order window alone overlaps too
-few of them. (Same-run kernel A/B, 1-20 Mev/s: 64 / 24 ahead is 10-15 % faster than 24 / 8; a miss here
-costs more than 100 ns, several events' work.)"""
 PREFETCH_MAX_EVENTS_PER_PIXEL = 4
 """From this many events per live pixel on, the raw-pixel pre-sum prefetches nothing per event: its few
-raw pixels stay in cache, and the prefetch's own work (about 1 ns per event) would be the larger cost."""
+raw pixels stay in cache, and the prefetch's own work would be the larger cost."""
 PREFETCH_BUCKET = 16
 """Pixels ahead in a death bucket whose accumulator is prefetched."""
 
@@ -139,126 +81,6 @@ def _death_window(a, t_ref, t1, k, w_us, tau_us, floor, ring):
     return d
 
 
-@njit(cache=True, nogil=True, inline="never")
-def _scatter(acc, cand, old, ev, evb, t0, lut, base, lki, lkw, use_tab, width, height):
-    """Add one window's event weights; lists the pixels touched for the first time in this window
-    (``cand[:nc]``) with their values before it (``old[:nc]``). Returns ``nc``.
-
-    A touched pixel's accumulator holds minus its value until the window ends (see the module docstring).
-
-    Branch-free bookkeeping: every event writes its pixel and old value into the next free slot
-    of ``cand`` / ``old`` and the slot is kept only on the first touch (``cand`` has one spare slot).
-    ``lki[r, 0]`` / ``lkw[r, 1]`` are the rectified index and weight of raw pixel ``r`` (one record).
-    """
-    nl = lut.shape[0]
-    nc = 0
-    n = ev.shape[0]
-    npx = width * height
-    lkf = lki.reshape(-1)
-    isz = ev.itemsize
-    nb = evb.shape[0]
-    for i in range(n):
-        if i & 3 == 0:  # the window's events: main memory when a reader thread handed them over
-            o = (i + PREFETCH_EVENTS) * isz
-            if o < nb:
-                _prefetch_stream(evb, o)
-        if use_tab:  # prefetch the record, then (once it has arrived) the accumulator, of events ahead
-            i1 = i + PREFETCH_RECORD
-            if i1 < n:
-                r1 = np.int64(ev[i1].y) * width + np.int64(ev[i1].x)
-                if r1 < npx:
-                    _prefetch(lkf, 2 * r1)
-            i2 = i + PREFETCH_ACC
-            if i2 < n:
-                r2 = np.int64(ev[i2].y) * width + np.int64(ev[i2].x)
-                if r2 < npx:
-                    j2 = lki[r2, 0]
-                    if j2 >= 0:
-                        _prefetch(acc, j2)
-        xi = np.int64(ev[i].x)
-        yi = np.int64(ev[i].y)
-        if xi >= width or yi >= height:
-            continue
-        r = yi * width + xi
-        if use_tab:
-            j = np.int64(lki[r, 0])
-            if j < 0:
-                continue
-            wgt = np.float64(lkw[r, 1])
-        else:
-            j = r
-            wgt = 1.0
-        d = ev[i].t - t0
-        d = min(max(d, 0), nl - 1)
-        a = acc[j]
-        cand[nc] = j
-        old[nc] = a
-        nc += np.int64(a >= 0.0)
-        acc[j] = -(abs(a) + np.float32(base * lut[d] * wgt))
-    return nc
-
-
-@njit(cache=True, nogil=True, inline="never")
-def _scatter_raw(acc, cand, old, rrf, rri, rrw, rlist, ev, evb, t0, lut, base, width, height, prefetch):
-    """:func:`_scatter` for dense windows (many events per pixel).
-
-    Per event only the time weight ``lut[t - t0]`` is summed, in float64, on the event's *raw* pixel
-    (``rrf[r, 1]``, zero between windows; ``rlist`` lists the raw pixels hit). The undistortion (rectified
-    pixel ``rri[r, 0]``, area weight ``rrw[r, 1]``) and the float32 accumulator are then visited once per
-    raw pixel hit, not per event: at high rates a pixel gets tens of events per window. The three are
-    views of one 16-byte record per raw pixel (see :class:`FastDecay`), so an isolated pixel costs one
-    cache line there, not two. Without an undistortion table the record is the identity with weight 1.
-    """
-    nl = lut.shape[0]
-    nr = 0
-    n = ev.shape[0]
-    npx = width * height
-    rff = rrf.reshape(-1)
-    isz = ev.itemsize
-    nb = evb.shape[0]
-    for i in range(n):
-        if i & 3 == 0:
-            o = (i + PREFETCH_EVENTS) * isz
-            if o < nb:
-                _prefetch_stream(evb, o)
-        i1 = i + PREFETCH_RECORD
-        if prefetch and i1 < n:
-            r1 = np.int64(ev[i1].y) * width + np.int64(ev[i1].x)
-            if r1 < npx:
-                _prefetch(rff, 2 * r1 + 1)
-        xi = np.int64(ev[i].x)
-        yi = np.int64(ev[i].y)
-        if xi >= width or yi >= height:
-            continue
-        r = yi * width + xi
-        d = ev[i].t - t0
-        d = min(max(d, 0), nl - 1)
-        a = rrf[r, 1]
-        rlist[nr] = r
-        nr += np.int64(a == 0.0)
-        rrf[r, 1] = a + lut[d]
-    nc = 0
-    for q in range(nr):
-        q2 = q + PREFETCH_ACC
-        if q2 < nr:
-            j2 = rri[rlist[q2], 0]
-            if j2 >= 0:
-                _prefetch(acc, j2)
-        r = rlist[q]
-        tw = rrf[r, 1]
-        rrf[r, 1] = 0.0
-        j = np.int64(rri[r, 0])
-        if j < 0:
-            continue
-        wgt = np.float64(rrw[r, 1])
-        a = acc[j]
-        cand[nc] = j
-        old[nc] = a
-        nc += np.int64(a >= 0.0)
-        acc[j] = -(abs(a) + np.float32(base * tw * wgt))
-    return nc
-
-
 @njit(cache=True, nogil=True)
 def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, pend, above, n_above_prev, cand, old, rrf, rri, rrw,
             rlist, sums, ev, evb, t0, t1, k, t_ref, lut, base, lki, lkw, use_tab, width, height, tau_us, floor, k_std, peak_frac,
@@ -267,8 +89,8 @@ def _kernel(acc, chunks, cnext, bhead, btail, bfill, free, meta, pend, above, n_
     ``cyc`` gets the cycle counts of the window's sections (:data:`SECTIONS`). ``pend`` (n, 2) stages the
     window's bucket pushes (pixel, bucket), births then survivors of the death bucket, made in that order
     after the death bucket is emptied (each bucket gets its pixels in the same order as when pushed at
-    once; one push loop: a helper call per push, with the seven bucket arrays as arguments, measured
-    ~75 ns a call, 28x the push itself, which we take for numba's handling of the array arguments).
+    once; one push loop inline, as a helper call per push with the seven bucket arrays as arguments
+    costs far more than the push itself).
 
     Returns (n_live, mean, std, vmax, thr, n_above, x0, y0, roi, full_scan).
     """
@@ -495,8 +317,7 @@ _WARM = []
 
 def _warm_up() -> None:
     """Compile (or load from numba's cache) the kernels a run reaches only later, once per process: the
-    renormalization first runs after ``RENORM_TAUS`` tau (40 windows), and loading it then cost that
-    window ~3 ms."""
+    renormalization first runs after ``RENORM_TAUS`` tau, and loading it then would delay that window."""
     if not _WARM:
         _renormalize(np.zeros(1, dtype=np.float32), 1.0, np.zeros(3))
         _WARM.append(True)
@@ -529,13 +350,13 @@ PAGE = 4096
 
 
 def _aligned_arrays(specs):
-    """Zeroed arrays ``[(shape, dtype), ...]`` carved from one 2 MB-aligned block (on 4 kB pages here: see
-    the module docstring). Returns ``(block, arrays)``.
+    """Zeroed arrays ``[(shape, dtype), ...]`` carved from one 2 MB-aligned block (see the module
+    docstring on huge pages). Returns ``(block, arrays)``.
 
     Every page of the block is written once here: ``np.zeros`` maps a large block lazily, so otherwise
     each page faults on its first write in some later window (the candidate lists and death-bucket
-    chunks reach new pages for hundreds of windows): about 3 ms at construction instead of page faults
-    landing in whichever window first reaches a page.
+    chunks reach new pages for hundreds of windows): the faults happen at construction instead of in
+    whichever window first reaches a page.
     """
     sizes = [(int(np.prod(shape)) * np.dtype(dt).itemsize + 63) // 64 * 64 for shape, dt in specs]
     block = np.zeros(sum(sizes) + HUGE_PAGE, dtype=np.uint8)
@@ -677,9 +498,9 @@ class FastDecay:
         later, when ``idx`` / ``val`` are first read (a viewer's worker thread, off the run loop).
 
         ``scaled=True``: only what a viewer draws, the uint8 image of :meth:`CapturedDecay.u8`, made now
-        (a max and a scaling pass over the state, writing 0.3 MB instead of copying 1.2 MB: the copy
-        of the cold state was the run loop's largest logging cost); ``idx`` / ``val`` / ``image()``
-        are not available then."""
+        (a max and a scaling pass over the state, writing a quarter of what a copy would: the copy of
+        the cold state is the run loop's largest logging cost); ``idx`` / ``val`` / ``image()`` are not
+        available then."""
         if scaled:
             acc = self.acc.reshape(self.height, self.width)
             m = float(acc.max()) if acc.size else 0.0
