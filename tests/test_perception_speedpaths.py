@@ -19,8 +19,10 @@ from evperiscope.events import EVENT_DTYPE, Window
 from evperiscope.geometry import T_from_pose
 from evperiscope.perception import fastdecay
 from evperiscope.perception.fastdecay import FastDecay
-from evperiscope.perception.segment import PEAK_FRACTION, clean_roi, roi_margin, threshold
+from evperiscope.perception.segment import PEAK_FRACTION, clean_roi, roi_margin
 from evperiscope.pipeline import Pipeline
+
+from decay_oracle import threshold
 
 REL = 1e-5
 

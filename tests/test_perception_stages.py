@@ -11,10 +11,11 @@ import pytest
 from evperiscope.camera import default_camera
 from evperiscope.events import make_events
 from evperiscope.perception.cluster import kmeans
-from evperiscope.perception.decay import (DecayState, accumulate, decay_stats, decay_window, fused_lookup,
-                                          undistort_lookup)
-from evperiscope.perception.segment import clean_roi, roi_margin, segment, threshold
+from evperiscope.perception.decay import fused_lookup, undistort_lookup
+from evperiscope.perception.segment import clean_roi, roi_margin
 from evperiscope.perception.tracker import TrackerState, update_tracker
+
+from decay_oracle import DecayState, accumulate, decay_stats, decay_window, segment, threshold
 
 W, H = 64, 48
 T0 = 1_700_000_000_000_000

@@ -1,9 +1,11 @@
-"""Binarize the decay image and clean it: threshold, opening, dilation, foreground pixels.
+"""Clean the thresholded decay image: opening, dilation, foreground pixels.
 
 The threshold is ``mean + k * std`` of the non-zero pixels of S (those above
-``nonzero_floor``; the statistics come from :func:`evperiscope.perception.decay.decay_stats`).
-Morphology runs with OpenCV on the bounding box of the foreground only (plus a
-margin as wide as the kernels), which gives the same mask as on the full image.
+``nonzero_floor``), capped at ``PEAK_FRACTION`` of the brightest pixel; it is
+taken inside the decay kernel (:class:`~evperiscope.perception.fastdecay.FastDecay`),
+which hands over the thresholded bounding box. Morphology runs with OpenCV on
+that box only (plus a margin as wide as the kernels), which gives the same
+mask as on the full image.
 """
 
 from __future__ import annotations
@@ -13,45 +15,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from numba import njit
-
-from .decay import DecaySnapshot
-
-
-@njit(cache=True, nogil=True)
-def _fg_bbox(idx, val, thr, width):
-    """Count and bounding box (u0, v0, u1, v1 inclusive) of the pixels above ``thr``."""
-    n = 0
-    u0 = width
-    v0 = 1 << 30
-    u1 = -1
-    v1 = -1
-    for q in range(idx.shape[0]):
-        if val[q] > thr:
-            j = idx[q]
-            v = j // width
-            u = j - v * width
-            if u < u0:
-                u0 = u
-            if u > u1:
-                u1 = u
-            if v < v0:
-                v0 = v
-            if v > v1:
-                v1 = v
-            n += 1
-    return n, u0, v0, u1, v1
-
-
-@njit(cache=True, nogil=True)
-def _fill_roi(roi, idx, val, thr, width, x0, y0):
-    for q in range(idx.shape[0]):
-        if val[q] > thr:
-            j = idx[q]
-            v = j // width
-            u = j - v * width
-            roi[v - y0, u - x0] = 255
-
 
 _KERNELS: dict[int, np.ndarray] = {}
 
@@ -85,40 +48,11 @@ class Segmentation:
 
 
 PEAK_FRACTION = 0.35
-"""The threshold never exceeds this fraction of the brightest pixel (see :func:`threshold`)."""
+"""The threshold never exceeds this fraction of the brightest pixel.
 
-
-def threshold(mean: float, std: float, vmax: float, threshold_k: float) -> float:
-    """``mean + k std`` of the non-zero pixels, capped at 0.35 of the peak value.
-
-    The cap matters at close range only: when the propeller discs make up most
-    of the non-zero pixels, mean + std falls inside the discs' own brightness
-    range and the dimmer discs (slower rotor, less contrast) are cut away.
-    Elsewhere mean + std is far below that and the cap does nothing.
-    """
-    t = mean + threshold_k * std
-    if vmax > 0:
-        t = min(t, PEAK_FRACTION * vmax)
-    return float(t)
-
-
-def segment(snap: DecaySnapshot, mean: float, std: float, threshold_k: float,
-            open_kernel_px: int, dilate_kernel_px: int, vmax: float = 0.0) -> Segmentation:
-    """Threshold (:func:`threshold`), open (erode then dilate), dilate once more, list foreground pixels."""
-    W, H = snap.width, snap.height
-    empty = np.zeros((0, 2), dtype=np.int32)
-    if snap.idx.shape[0] == 0:
-        return Segmentation(W, H, 0.0, 0, empty)
-    thr = threshold(mean, std, vmax, threshold_k)
-    n, u0, v0, u1, v1 = _fg_bbox(snap.idx, snap.val, thr, W)
-    if n == 0:
-        return Segmentation(W, H, thr, 0, empty)
-    margin = roi_margin(open_kernel_px, dilate_kernel_px)
-    x0, y0 = max(0, u0 - margin), max(0, v0 - margin)
-    x1, y1 = min(W, u1 + margin + 1), min(H, v1 + margin + 1)
-    roi = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
-    _fill_roi(roi, snap.idx, snap.val, thr, W, x0, y0)
-    return clean_roi(roi, x0, y0, thr, n, W, H, open_kernel_px, dilate_kernel_px)
+The cap matters at close range only: when the propeller discs make up most of the non-zero pixels,
+mean + std falls inside the discs' own brightness range and the dimmer discs (slower rotor, less
+contrast) would be cut away. Elsewhere mean + std is far below it."""
 
 
 def roi_margin(open_kernel_px: int, dilate_kernel_px: int) -> int:
@@ -165,4 +99,4 @@ def _offset(pts: np.ndarray, x0: int, y0: int) -> np.ndarray:
     return pts + np.array([x0, y0], dtype=np.int32)
 
 
-__all__ = ["Segmentation", "segment", "clean_roi", "roi_margin", "threshold", "PEAK_FRACTION"]
+__all__ = ["Segmentation", "clean_roi", "roi_margin", "PEAK_FRACTION"]
