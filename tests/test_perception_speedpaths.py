@@ -102,8 +102,8 @@ def test_fast_decay_equals_a_dense_float64_iir_and_its_threshold(undistort, raw_
     pl = Pipeline()
     pc = pl.config.perception
     W, H = pl.camera.width, pl.camera.height
-    table = pl._table if undistort else None
-    lookup = pl._lookup if undistort else None
+    table = pl.undistort_table if undistort else None
+    lookup = pl.lookup if undistort else None
     ref = DenseReference(W, H, table, pc.nonzero_floor, pc.tau_ms)
     fd = FastDecay(W, H)
     margin = roi_margin(pc.open_kernel_px, pc.dilate_kernel_px)
@@ -148,7 +148,7 @@ def test_pipeline_images_are_the_dense_reference():
     pl = Pipeline(keep_images=True)
     pc = pl.config.perception
     W, H = pl.camera.width, pl.camera.height
-    ref = DenseReference(W, H, pl._table, pc.nonzero_floor, pc.tau_ms)
+    ref = DenseReference(W, H, pl.undistort_table, pc.nonzero_floor, pc.tau_ms)
     k3o = np.ones((pc.open_kernel_px,) * 2, np.uint8)
     k3d = np.ones((pc.dilate_kernel_px,) * 2, np.uint8)
     n_equal = 0
@@ -175,11 +175,11 @@ def test_a_seek_backwards_starts_a_fresh_image():
     fd = FastDecay(W, H)
     wins = [w for w, _ in hover_windows(12, rate_ev_s=1e6, seed=9)]
     for w in wins:
-        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl._lookup, pc.nonzero_floor, pc.threshold_k,
+        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl.lookup, pc.nonzero_floor, pc.threshold_k,
                   PEAK_FRACTION, 7)
-    ref = DenseReference(W, H, pl._table, pc.nonzero_floor, pc.tau_ms)
+    ref = DenseReference(W, H, pl.undistort_table, pc.nonzero_floor, pc.tau_ms)
     for w in wins[2:5]:  # back in time
-        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl._lookup, pc.nonzero_floor, pc.threshold_k,
+        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl.lookup, pc.nonzero_floor, pc.threshold_k,
                   PEAK_FRACTION, 7)
         S = ref.window(w.events, w.t0_us, w.t1_us)
     _check_image(fd.snapshot().image().astype(np.float64), S, pc.nonzero_floor)
@@ -307,7 +307,7 @@ def test_capture_is_the_snapshot_of_its_window_even_after_the_state_moves_on():
     margin = roi_margin(pc.open_kernel_px, pc.dilate_kernel_px)
     pairs = []
     for i, w in enumerate(_mixed_stream(12, seed=5)):
-        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl._lookup, pc.nonzero_floor, pc.threshold_k,
+        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl.lookup, pc.nonzero_floor, pc.threshold_k,
                   PEAK_FRACTION, margin)
         if i in (4, 8):
             pairs.append((fd.capture(), fd.snapshot()))
@@ -378,7 +378,7 @@ def test_decay_kernel_section_cycles_add_up_within_the_call():
     assert fd.section_cycles.shape == (len(SECTIONS),)
     for i, w in enumerate(_mixed_stream(10, seed=2)):
         t0 = time.perf_counter()
-        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl._lookup, pc.nonzero_floor, pc.threshold_k,
+        fd.window(w.events, w.t0_us, w.t1_us, pc.tau_ms, pl.lookup, pc.nonzero_floor, pc.threshold_k,
                   PEAK_FRACTION, margin)
         wall = time.perf_counter() - t0
         c = fd.section_cycles

@@ -67,7 +67,7 @@ def test_far_discs_without_cut_are_unbiased():
         assert abs(_radial_bias(radius, 0.0)) < 0.05
 
 
-def test_hover_6m_rim_centres_and_range_are_unbiased():
+def test_hover_6m_rim_centres_and_range_are_unbiased(monkeypatch):
     """Simulated 6 m hover: rim centres vs the true hubs' rim model, radial mean, and the range."""
     from evperiscope.config import load_config
     from evperiscope.estimation.measurement import _ellipse_offsets
@@ -75,20 +75,21 @@ def test_hover_6m_rim_centres_and_range_are_unbiased():
     from evperiscope.geometry import pose_from_T
     from evperiscope.pipeline import Pipeline
     from evperiscope.sim.simulator import Simulator
+    from evperiscope.stages import estimate
 
     cfg = load_config(None).replace(estimation={"max_altitude_m": 8.3})
     sim = Simulator.from_scenario("hover-6m", seed=0, duration_s=1.5)
     pl = Pipeline(cfg, sim.camera)
-    K, B, rad = pl.K, pl.B, cfg.geometry.prop_radius_m
+    K, B, rad = pl.K, pl.context.B, cfg.geometry.prop_radius_m
     cap = {}
-    orig = pl._rim_measurements
+    orig = estimate.rim_measurements
 
-    def spy(seg, ordered, sel, radius):
-        m, s = orig(seg, ordered, sel, radius)
+    def spy(*args):
+        m, s = orig(*args)
         cap["c"] = m.copy()
         return m, s
 
-    pl._rim_measurements = spy
+    monkeypatch.setattr(estimate, "rim_measurements", spy)
     radial, dz = [], []
     k = 0
     while True:

@@ -27,7 +27,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/control/mission.py _step",
         "evperiscope/eval/mapping.py run_orchard",
         "evperiscope/io/ros2.py messages",
-        "evperiscope/pipeline.py step",
         "evperiscope/sim/simulator.py __init__",
         "evperiscope/viz/rerun_bridge.py _on_window",
     },
