@@ -92,8 +92,8 @@ _LITTLE = sys.byteorder == "little"
 
 
 def _offset(pts: np.ndarray, x0: int, y0: int) -> np.ndarray:
-    """``pts + (x0, y0)`` for (N, 2) int32 points, as one int64 add per point: numpy's add over rows of
-    two is ~4 ns a row (19 us for 4000 points), this ~2 us. Exact: u + x0 < 2^31, so no carry into v."""
+    """``pts + (x0, y0)`` for (N, 2) int32 points, as one int64 add per point (numpy's add over rows of
+    two costs far more per row). Exact: u + x0 < 2^31, so no carry into v."""
     if _LITTLE and pts.flags.c_contiguous and 0 <= x0 and 0 <= y0:
         return (pts.view(np.int64) + np.int64(int(x0) + (int(y0) << 32))).view(np.int32)
     return pts + np.array([x0, y0], dtype=np.int32)

@@ -35,7 +35,7 @@ def _valid_pairs(centroids, counts):
     """(every count > 0 and every centroid finite, upper-triangle pairwise distances) in one pass.
 
     The same arithmetic as :func:`pairwise_distances` (``sqrt(dx * dx + dy * dy)``, no fused ops), so
-    the distances are bit-identical; about 10x less overhead than the numpy calls on 4 points.
+    the distances are bit-identical; far less overhead than the numpy calls on 4 points.
     """
     k = centroids.shape[0]
     ok = True
@@ -60,8 +60,8 @@ def _valid_pairs(centroids, counts):
 def _drop_front(D, tol):
     """Rows to drop from the front of the history ``D`` (n, p) until the rest is consistent (at most n - 1):
     every distance within ``tol`` (relative) of its column mean, the mean a sequential row sum over the count
-    (as numpy's ``mean(axis=0)`` for fewer than 8 rows: the default 5-window history decides exactly as the
-    numpy rule it replaced)."""
+    (as numpy's ``mean(axis=0)`` for fewer than 8 rows, so the default 5-window history decides exactly as
+    ``np.mean`` would)."""
     n, p = D.shape
     s = 0
     while n - s > 1:
