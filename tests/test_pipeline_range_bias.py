@@ -56,8 +56,8 @@ def _radial_bias(radius, cut_px, dilate=True, seed=0, trials=12):
 @pytest.mark.parametrize("cut_px", [1.5, 2.5])
 def test_far_discs_mask_dilation_adds_no_outward_shift(radius, cut_px):
     # a small disc cut on its inner side (the body plate over the rear discs at 4-6 m): the dilated mask's
-    # envelope is 1-1.4 px outside the events except along the cut, so without the step back to the decay
-    # the circle moved away from the cut by a further 0.17-0.34 px (3 % of the hub spacing at 6 m)
+    # envelope lies outside the events except along the cut; without the step back to the decay the
+    # circle would move away from the cut
     extra = _radial_bias(radius, cut_px) - _radial_bias(radius, cut_px, dilate=False)
     assert abs(extra) < 0.12, extra
 
@@ -112,7 +112,6 @@ def test_hover_6m_rim_centres_and_range_are_unbiased(monkeypatch):
         if out.done:
             break
     assert len(dz) > 100
-    # before the fix (this run): +0.25 px (3 % of the 7.4 px hub distance) and the range 0.18 m short;
-    # after: +0.08 px, 0.06 m
+    # an outward rim bias of a few percent of the hub distance would show as a range clearly too short
     assert np.mean(radial) < 0.15, np.mean(radial)
     assert abs(np.mean(dz)) < 0.12, np.mean(dz)
