@@ -191,6 +191,7 @@ def _disc_hx_jac(x, B, sel, fx, fy, cx, cy, radius):
             H[2 * q + 1, j] += (op[q, 1] - om[q, 1]) / (2 * e)
     return h, H
 
+
 def hx(x: np.ndarray, B: np.ndarray, sel: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Predicted rectified pixels (2m,) of rotors ``sel``."""
     return _hx_jac(np.asarray(x, dtype=np.float64).ravel(), B, sel, K[0, 0], K[1, 1], K[0, 2], K[1, 2])[0]
