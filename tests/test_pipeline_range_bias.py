@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from evperiscope.perception.cluster import rim_circles
+from evperiscope.perception.rim import rim_circles
 
 
 def _far_discs(radius, centres, cut_px, dilate=True, shape=(80, 100)):
@@ -56,8 +56,8 @@ def _radial_bias(radius, cut_px, dilate=True, seed=0, trials=12):
 @pytest.mark.parametrize("cut_px", [1.5, 2.5])
 def test_far_discs_mask_dilation_adds_no_outward_shift(radius, cut_px):
     # a small disc cut on its inner side (the body plate over the rear discs at 4-6 m): the dilated mask's
-    # envelope is 1-1.4 px outside the events except along the cut, so without the step back to the decay
-    # the circle moved away from the cut by a further 0.17-0.34 px (3 % of the hub spacing at 6 m)
+    # envelope lies outside the events except along the cut; without the step back to the decay the
+    # circle would move away from the cut
     extra = _radial_bias(radius, cut_px) - _radial_bias(radius, cut_px, dilate=False)
     assert abs(extra) < 0.12, extra
 
@@ -67,28 +67,29 @@ def test_far_discs_without_cut_are_unbiased():
         assert abs(_radial_bias(radius, 0.0)) < 0.05
 
 
-def test_hover_6m_rim_centres_and_range_are_unbiased():
+def test_hover_6m_rim_centres_and_range_are_unbiased(monkeypatch):
     """Simulated 6 m hover: rim centres vs the true hubs' rim model, radial mean, and the range."""
     from evperiscope.config import load_config
-    from evperiscope.estimation.ekf import _ellipse_offsets
+    from evperiscope.estimation.measurement import _ellipse_offsets
     from evperiscope.events import Window
     from evperiscope.geometry import pose_from_T
     from evperiscope.pipeline import Pipeline
     from evperiscope.sim.simulator import Simulator
+    from evperiscope.stages import estimate
 
     cfg = load_config(None).replace(estimation={"max_altitude_m": 8.3})
     sim = Simulator.from_scenario("hover-6m", seed=0, duration_s=1.5)
     pl = Pipeline(cfg, sim.camera)
-    K, B, rad = pl.K, pl.B, cfg.geometry.prop_radius_m
+    K, B, rad = pl.K, pl.context.B, cfg.geometry.prop_radius_m
     cap = {}
-    orig = pl._rim_measurements
+    orig = estimate.rim_measurements
 
-    def spy(seg, ordered, sel, radius):
-        m, s = orig(seg, ordered, sel, radius)
+    def spy(*args):
+        m, s = orig(*args)
         cap["c"] = m.copy()
         return m, s
 
-    pl._rim_measurements = spy
+    monkeypatch.setattr(estimate, "rim_measurements", spy)
     radial, dz = [], []
     k = 0
     while True:
@@ -111,7 +112,6 @@ def test_hover_6m_rim_centres_and_range_are_unbiased():
         if out.done:
             break
     assert len(dz) > 100
-    # before the fix (this run): +0.25 px (3 % of the 7.4 px hub distance) and the range 0.18 m short;
-    # after: +0.08 px, 0.06 m
+    # an outward rim bias of a few percent of the hub distance would show as a range clearly too short
     assert np.mean(radial) < 0.15, np.mean(radial)
     assert abs(np.mean(dz)) < 0.12, np.mean(dz)

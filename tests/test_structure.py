@@ -26,7 +26,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/control/closed_loop.py fly",
         "evperiscope/control/mission.py _step",
         "evperiscope/io/ros2.py messages",
-        "evperiscope/pipeline.py step",
     },
     "import circles": {
         "evperiscope.io.base <-> evperiscope.io.live",
@@ -44,12 +43,9 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope.runtime imports evperiscope.bench.pipeline (runtime -> bench)",
     },
     "modules over the line limit": {
-        "evperiscope/estimation/ekf.py",
         "evperiscope/io/codecs.py",
         "evperiscope/io/ros1.py",
         "evperiscope/io/ros2.py",
-        "evperiscope/perception/cluster.py",
-        "evperiscope/perception/fastdecay.py",
     },
 }
 
