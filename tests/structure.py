@@ -26,13 +26,14 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
     "perception": ("io", "estimation", "pipeline", "runtime", "control", "sim", "mapping", *_TOP, *_VIEW),
     "estimation": ("io", "pipeline", "runtime", "control", "sim", "mapping", *_TOP, *_VIEW),
     "pipeline": ("io", "runtime", "control", "sim", "mapping", *_TOP, *_VIEW),
+    "stages": ("io", "pipeline", "runtime", "control", "sim", "mapping", *_TOP, *_VIEW),
     "control": ("runtime", "sim", "mapping", *_TOP, *_VIEW),
     "mapping": ("runtime", "sim", "control", *_TOP, *_VIEW),
     "sim": ("runtime", "mapping", "pipeline", *_TOP, *_VIEW),
     "runtime": (*_TOP, *_VIEW),
 }
 CORE = ("events", "errors", "messages", "geometry", "config", "camera", "rig", "report", "observe",
-        "io", "perception", "estimation", "pipeline", "control", "mapping", "sim", "runtime")
+        "io", "perception", "estimation", "stages", "pipeline", "control", "mapping", "sim", "runtime")
 
 
 def modules(root: Path) -> dict[str, Path]:
