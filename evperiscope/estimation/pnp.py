@@ -148,8 +148,8 @@ def _first_pose_one(img_pts, obj_pts, K, max_tilt_deg, min_alt_m, max_alt_m, tie
 
 RIM_RATIO_RANGE = (0.75, 1.4)
 """First pose: each fitted rim radius over that propeller's disc radius projected with that pose must lie
-here (measured 0.96-1.23 on the simulated hovers from 0.5 to 6 m, default and unseen setups; a disc cut
-by the image's edge measured inward gives a squeezed, tilted pose whose far discs are 0.6x the rims)."""
+here. A right pose gives ratios near 1; a disc cut by the image's edge, measured inward, gives a squeezed,
+tilted pose whose far discs come out well below their rims."""
 
 
 IN_VIEW_MARGIN = 0.5

@@ -59,7 +59,7 @@ class MapConfig:
     bundled_carving: bool = False
     """Carve each ray from its end back toward the sensor and stop where it meets space another ray of the
     same scan already carved (rays from one origin converge, so the rest of the path is shared within a
-    voxel). Several times faster; may leave a few voxels between converging rays un-carved in that scan."""
+    voxel). Cheaper than carving every ray whole; may leave a few voxels between converging rays un-carved in that scan."""
 
     def __post_init__(self) -> None:
         if not (self.voxel_m > 0 and np.isfinite(self.voxel_m)):

@@ -100,7 +100,7 @@ def decay_u8_from(src) -> np.ndarray | None:
 def decay_u8(result) -> np.ndarray | None:
     """The decay image of a window result scaled to uint8 (0 .. its maximum), or None.
 
-    Sparse pixels when available (about 3x faster than building the dense float
+    Sparse pixels when available (cheaper than building the dense float
     image), the dense ``result.decay`` otherwise; both give the same pixels.
     Call it before the pipeline's next step.
     """
@@ -122,11 +122,11 @@ _PNG_END = _png_chunk(b"IEND", b"")
 
 
 def encode_mask(mask) -> bytes:
-    """A 1-bit greyscale PNG of ``mask > 0`` (lossless; about 0.1 ms and under 1 kB for a 640 x 480 mask).
+    """A 1-bit greyscale PNG of ``mask > 0`` (lossless; a 640 x 480 mask takes under 1 kB).
 
     The rows are bit-packed by numpy and deflated with zlib's run-length
-    strategy (a mask is mostly long runs of zeros): about 3x faster than
-    OpenCV's bilevel PNG writer for the same pixels. ``mask`` may also be a
+    strategy (a mask is mostly long runs of zeros), which beats OpenCV's
+    bilevel PNG writer on the same pixels. ``mask`` may also be a
     :class:`MaskBox` (:func:`mask_source`): the same PNG, only the box is packed.
     """
     if isinstance(mask, MaskBox):
@@ -195,10 +195,9 @@ def mask_source(result):
 class DecayJpeg:
     """JPEGs of decay images (square-root inferno), reusing the uint8 and BGR buffers between frames.
 
-    Same bytes as ``encode_decay_u8(decay_u8_from(src))``. (Colouring only the
-    snapshot's pixels in place was tried: numpy's fancy indexing of 3-byte
-    pixels costs more than OpenCV's table lookup over the whole image once a
-    snapshot has more than a few thousand live pixels.) Not thread-safe: one
+    Same bytes as ``encode_decay_u8(decay_u8_from(src))``. The whole image goes
+    through OpenCV's table lookup: numpy's fancy indexing of 3-byte pixels costs
+    more once a snapshot has a few thousand live pixels. Not thread-safe: one
     per thread.
     """
 
