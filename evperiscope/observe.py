@@ -1,7 +1,7 @@
 """What the run loops hand to observers (Rerun bridge, viser panel, exporters).
 
-Data flows one way: a run loop (``runtime.Runner`` for recordings, the closed
-loop of ``control`` for ``fly``) builds one :class:`Frame` per window and calls
+Data flows one way: the run loop (``runtime.RunLoop``, which ``run``, ``fly``,
+``eval`` and ``bench`` configure) builds one :class:`Frame` per window and calls
 every observer. Observers never reach back into the pipeline; live changes go
 through ``runtime.RunControl``.
 """
@@ -35,6 +35,8 @@ class Frame:
     mission_state: str | None = None
     truth_T_cam_body: Any = None  # 4x4 ndarray or None
     extra: dict[str, Any] = field(default_factory=dict)  # sim state, map updates, ...
+    step_s: float = 0.0  # wall time of Pipeline.step on this window
+    step_cpu_s: float = 0.0  # the run loop thread's CPU time of that step
 
 
 class Observer:

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from evperiscope.bench.pipeline import PropellerEvents, hover_windows
+from evperiscope.sim.synthetic import PropellerEvents, hover_windows
 from evperiscope.events import EVENT_DTYPE, Window
 from evperiscope.geometry import T_from_pose
 from evperiscope.perception import fastdecay

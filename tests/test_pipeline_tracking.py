@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evperiscope.bench.pipeline import PropellerEvents, hover_windows
+from evperiscope.sim.synthetic import PropellerEvents, hover_windows
 from evperiscope.camera import CameraModel, default_camera
 from evperiscope.config import Config
 from evperiscope.errors import CalibrationError, ConfigError

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from evperiscope.bench.pipeline import PropellerEvents
+from evperiscope.sim.synthetic import PropellerEvents
 from evperiscope.config import Config
 from evperiscope.events import rechunk_by_time
 from evperiscope.geometry import T_from_pose

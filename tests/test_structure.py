@@ -59,7 +59,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope.mapping.localization imports evperiscope.sim.world_sensors (mapping -> sim)",
         "evperiscope.mapping.occupancy imports evperiscope.sim.world (mapping -> sim)",
         "evperiscope.mapping.periscope imports evperiscope.sim.world_sensors (mapping -> sim)",
-        "evperiscope.runtime imports evperiscope.bench.pipeline (runtime -> bench)",
     },
     "modules over the line limit": {
         "evperiscope/estimation/ekf.py",
