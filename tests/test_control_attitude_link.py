@@ -195,7 +195,7 @@ def send_state_nowait(veh, clock, R, t_us: int) -> None:
 def test_short_closed_loop_flight_fuses_the_mavlink_attitude():
     from evperiscope.camera import default_camera
     from evperiscope.config import Config
-    from evperiscope.control.closed_loop import fly
+    from evperiscope.runtime.closed_loop import fly
 
     cfg = Config().replace(control=dict(target_z_m=1.0, takeoff_altitude_m=1.0))
     s = fly("hover-1m", seed=1, duration_s=5.0, config=cfg, mavlink=True, attitude=True,
@@ -211,7 +211,7 @@ def test_short_closed_loop_flight_fuses_the_mavlink_attitude():
 def test_short_closed_loop_flight_fuses_the_vio_attitude_without_mavlink():
     from evperiscope.camera import default_camera
     from evperiscope.config import Config
-    from evperiscope.control.closed_loop import fly
+    from evperiscope.runtime.closed_loop import fly
 
     cfg = Config().replace(control=dict(target_z_m=1.0, takeoff_altitude_m=1.0))
     s = fly("hover-1m", seed=1, duration_s=4.0, config=cfg, attitude=True,

@@ -8,7 +8,7 @@ import pytest
 
 from evperiscope.camera import default_camera
 from evperiscope.config import Config
-from evperiscope.control.closed_loop import fly
+from evperiscope.runtime.closed_loop import fly
 from evperiscope.observe import Observer
 
 

@@ -50,7 +50,7 @@ def register(sub) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from ..config import load_config
-    from ..control.closed_loop import fly
+    from ..runtime.closed_loop import fly
     from ..errors import InputError
 
     if not args.duration > 0:

@@ -108,7 +108,7 @@ def _common(s: dict) -> dict:
 
 def _tracking_job(job: dict) -> dict:
     """One tracking run (a worker process may run it): the JSON record of its result."""
-    from ..control.closed_loop import fly
+    from ..runtime.closed_loop import fly
 
     kw = {"wind_mps": float(job["wind_mps"])}
     s = fly(job["scenario"], seed=job["seed"], duration_s=job["duration_s"] + 40.0, mavlink=job["mavlink"],
@@ -119,7 +119,7 @@ def _tracking_job(job: dict) -> dict:
 
 def _landing_job(job: dict) -> dict:
     """One takeoff-track-land run from the docking pad: the JSON record of its result."""
-    from ..control.closed_loop import fly
+    from ..runtime.closed_loop import fly
 
     kw = {} if job["wind_mps"] is None else {"wind_mps": float(job["wind_mps"])}
     s = fly(job["scenario"], seed=job["seed"], duration_s=60.0, land_after_s=job["track_s"], mavlink=job["mavlink"],

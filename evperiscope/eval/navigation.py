@@ -151,7 +151,7 @@ def run_once(seed: int, relpose: str = "fixed", depth_rate_hz: float = 5.0, time
 
 
 class ClosedLoopDriver:
-    """``ugv_driver`` for :func:`evperiscope.control.closed_loop.fly`: map, plan and drive the simulated UGV.
+    """``ugv_driver`` for :func:`evperiscope.runtime.closed_loop.fly`: map, plan and drive the simulated UGV.
 
     Per window (200 Hz) it receives the fly loop's frame: the UAV depth image (30 Hz, integrated at
     ``depth_rate_hz``) and VIO (map frame = the VIO odom frame expressed in the world, known from the take-off
@@ -374,7 +374,7 @@ def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "est
     """
     import time
 
-    from ..control.closed_loop import fly
+    from ..runtime.closed_loop import fly
     from ..runtime import RunControl
 
     world = World.scene("foliage", seed=seed)

@@ -188,7 +188,7 @@ def run_robustness_case(case: str, cfg, camera=None, geometry=None, overrides: d
     sim = Simulator.from_scenario(scen, seed=seed, duration_s=None if long else dur,
                                   camera=camera, geometry=geometry, **(overrides or {}))
     if case == "pad":
-        from ..control.closed_loop import place_on_pad
+        from ..runtime.closed_loop import place_on_pad
 
         place_on_pad(sim)  # take off from the docking pad over the camera: the first discs are huge
     stop_us = sim.t_start_us + int(round(dur * 1e6))

@@ -1,11 +1,14 @@
 """Simulator + pipeline + mission in closed loop, one 5 ms window at a time (``evperiscope fly``).
 
-Per window: the simulator renders the window's events (raw pixels) from the
-true state -> :class:`~evperiscope.pipeline.Pipeline` estimates ``T_cam_body``
--> :class:`~evperiscope.control.mission.Mission` computes the body-frame
-command -> the command link takes it into the simulator for the next window:
-directly (:class:`~evperiscope.control.link.SimLink`) or, with
-``mavlink=True``, over MAVLink on loopback UDP through a
+:func:`fly` configures the run loop (:class:`~evperiscope.runtime.loop.RunLoop`):
+the **source** (:class:`ClosedLoopSource`) is the simulator's current window,
+rendered (raw pixels) from the true state; the
+:class:`~evperiscope.pipeline.Pipeline` estimates ``T_cam_body``; the
+**controller** is the :class:`~evperiscope.control.mission.Mission`, which
+computes the body-frame command; the **link** (:class:`SimulatedVehicle`)
+takes it into the simulator, which makes the next window: directly
+(:class:`~evperiscope.control.link.SimLink`) or, with ``mavlink=True``, over
+MAVLink on loopback UDP through a
 :class:`~evperiscope.control.sim_vehicle.SimVehicle` (the same messages a
 PX4 would get). Every window becomes an :class:`~evperiscope.observe.Frame`
 (command, mission state, truth) for the observers.
@@ -41,11 +44,13 @@ import numpy as np
 from ..config import Config
 from ..events import Window
 from ..messages import VehicleAction, VelocityCommand
-from ..observe import Frame, ObserverGroup, RunInfo
-from .controller import feedforward_from_ugv, within_limits
-from .link import McapCommandLog, SimLink
-from .mission import Mission, VehicleState
-from .pid import wrap_pi
+from ..control.controller import feedforward_from_ugv, within_limits
+from ..control.link import McapCommandLog, SimLink
+from ..control.mission import Mission, VehicleState
+from ..control.pid import wrap_pi
+from ..observe import Frame, Observer, ObserverGroup, RunInfo
+from .loop import RunLoop, Tick
+from .warmup import warm_up
 
 
 def _yaw_of(T) -> float:
@@ -161,161 +166,266 @@ def fly(scenario: str = "hover", seed: int = 0, duration_s: float | None = 60.0,
         place_on_pad(sim)
     pipe = Pipeline(cfg, sim.camera)
     if realtime or mavlink:
-        from ..runtime import warm_up
-
         warm_up(pipe)  # no first-call compile stalls on the wall clock (the pipeline itself is untouched)
-    obs = ObserverGroup(list(observers))
-    mission = Mission(cfg.control, land_after_s=land_after_s, on_log=obs.on_log)
+    window_us = int(getattr(sim, "window_us", 5000))
     log = McapCommandLog(mcap_log) if mcap_log else None
-    link = vehicle = None
-    sim_clock = [int(sim.t_us)]  # the simulated time the vehicle last reported (us): the link's clock
-    if mavlink:
-        from .sim_vehicle import connect_loopback
-
-        att_kw = dict(clock_us=lambda: sim_clock[0], vehicle_kwargs={"seed": int(seed) + 17}) if attitude else {}
-        link, vehicle = connect_loopback(mavlink_port, takeoff_altitude_m=cfg.control.takeoff_altitude_m,
-                                         on_log=obs.on_log, **att_kw)
-        obs.on_log(int(sim.t_us), "info", f"mavlink: connected over {link.url}")
-    simlink = SimLink(sim)
-    can_skip = callable(getattr(sim, "set_render_events", None))
-    rendering = True
-    if not render_takeoff and can_skip:
-        sim.set_render_events(False)
-        rendering = False
-    quad = _quad_of(sim)
-    _px4_setpoint_semantics(quad, cfg.control.takeoff_altitude_m)
+    obs = ObserverGroup([*observers, *([_CommandLogObserver(log)] if log is not None else []), *([_WindowBar(
+        None if duration_s is None else int(round(duration_s * 1e6)) // window_us)] if progress else [])])
+    mission = Mission(cfg.control, land_after_s=land_after_s, on_log=obs.on_log)
+    vehicle = SimulatedVehicle(sim, cfg, obs.on_log, mavlink, mavlink_port, seed, attitude,
+                               render_takeoff, render_after_land)
     st = _Stats(settle_s, score_s)
-    obs.on_start(RunInfo(name=f"fly {scenario} (seed {seed})", camera=sim.camera, config=cfg, source=None,
+    loop = RunLoop(pipe, obs, controller=_Pilot(mission, vehicle, st, cfg, ugv_driver, ugv_feedforward),
+                   link=vehicle, control=control, realtime=realtime,
+                   stop=_Stop(st, vehicle, duration_s, stop_after_touchdown_s, land_after_s))
+    loop.start(RunInfo(name=f"fly {scenario} (seed {seed})", camera=sim.camera, config=cfg, source=None,
                          has_ground_truth=True, closed_loop=True,
                          extra={"scenario": scenario, "seed": seed, "mavlink": mavlink}))
-    window_us = int(getattr(sim, "window_us", 5000))
-    end_us = None if duration_s is None else int(sim.t_us) + int(round(duration_s * 1e6))
     wall0 = time.perf_counter()
-    t_first = int(sim.t_us)
-    out = simlink.send(VelocityCommand.hover_at(int(sim.t_us)))
-    # altitude reference = home: the body origin resting on the ground (PX4 reports height above home)
-    gear = getattr(getattr(quad, "params", None), "gear_height_m", None)
-    if quad is not None and getattr(quad, "landed", False):
-        z_ground = float(out.T_world_uav[2, 3])
-    else:
-        z_ground = float(gear) if gear is not None else float(out.T_world_uav[2, 3])
-    att_src = _AttitudeSource(link, vehicle) if attitude else None
-    if att_src is not None:
-        att_src.report(out, quad, z_ground, sim_clock)
-    index = 0
-    cmd = None
-    bar = None
-    ff = None  # feed-forward of the UGV's own motion (the driver's last command)
-    if progress:
+    try:
+        vehicle.start()
+        loop.run(ClosedLoopSource(vehicle))
+    finally:
+        try:
+            vehicle.close()
+        finally:
+            loop.close()
+    wall_s = time.perf_counter() - wall0
+    out_summary = _summary(st, mission, loop.windows, loop.windows * vehicle.window_us * 1e-6, wall_s, scenario,
+                           seed, mavlink, vehicle.link)
+    if vehicle.att_src is not None:
+        out_summary.update(vehicle.att_src.summary())
+    return out_summary
+
+
+class SimulatedVehicle:
+    """The link of the closed loop: each command steps the simulated vehicle one window (``out``).
+
+    Directly (:class:`~evperiscope.control.link.SimLink`) or, with ``mavlink``, over MAVLink on loopback UDP
+    through a :class:`~evperiscope.control.sim_vehicle.SimVehicle`. Before each step it switches the event
+    rendering as ``render_takeoff`` / ``render_after_land`` ask; :meth:`state` is the mission's vehicle state.
+    """
+
+    def __init__(self, sim, cfg: Config, on_log, mavlink: bool, mavlink_port: int | None, seed: int,
+                 attitude: bool, render_takeoff: bool, render_after_land: bool) -> None:
+        self.sim = sim
+        self.link = self.vehicle = None
+        self.sim_clock = [int(sim.t_us)]  # the simulated time the vehicle last reported (us): the link's clock
+        if mavlink:
+            from ..control.sim_vehicle import connect_loopback
+
+            att_kw = dict(clock_us=lambda: self.sim_clock[0],
+                          vehicle_kwargs={"seed": int(seed) + 17}) if attitude else {}
+            self.link, self.vehicle = connect_loopback(mavlink_port, takeoff_altitude_m=cfg.control.takeoff_altitude_m,
+                                                       on_log=on_log, **att_kw)
+            on_log(int(sim.t_us), "info", f"mavlink: connected over {self.link.url}")
+        self.simlink = SimLink(sim)
+        self.can_skip = callable(getattr(sim, "set_render_events", None))
+        self.render_takeoff = render_takeoff
+        self.render_after_land = render_after_land
+        self.rendering = True
+        if not render_takeoff and self.can_skip:
+            sim.set_render_events(False)
+            self.rendering = False
+        self.quad = _quad_of(sim)
+        _px4_setpoint_semantics(self.quad, cfg.control.takeoff_altitude_m)
+        self.window_us = int(getattr(sim, "window_us", 5000))
+        self.end_t0_us = int(sim.t_us)
+        self.att_src = _AttitudeSource(self.link, self.vehicle) if attitude else None
+        self.ugv_velocity = None  # the UGV driver's (v, omega) for the next window, or None
+        self.out = None
+        self.z_ground = 0.0
+
+    def start(self) -> None:
+        """The first window (a hover command) and the altitude reference."""
+        sim, quad = self.sim, self.quad
+        self.end_t0_us = int(sim.t_us)
+        out = self.out = self.simlink.send(VelocityCommand.hover_at(int(sim.t_us)))
+        # altitude reference = home: the body origin resting on the ground (PX4 reports height above home)
+        gear = getattr(getattr(quad, "params", None), "gear_height_m", None)
+        if quad is not None and getattr(quad, "landed", False):
+            self.z_ground = float(out.T_world_uav[2, 3])
+        else:
+            self.z_ground = float(gear) if gear is not None else float(out.T_world_uav[2, 3])
+        if self.att_src is not None:
+            self.att_src.report(out, quad, self.z_ground, self.sim_clock)
+
+    @property
+    def landed(self) -> bool:
+        quad = self.quad
+        return bool(getattr(quad, "landed", False)) if quad is not None else (
+            str(getattr(self.out, "mode", "")) in ("disarmed", "armed"))
+
+    def state(self) -> VehicleState:
+        """The vehicle state at the current window: from the MAVLink telemetry, or straight from the simulator."""
+        if self.vehicle is not None:
+            return self.link.vehicle_state()
+        out = self.out
+        alt = float(out.T_world_uav[2, 3]) - self.z_ground
+        return VehicleState(str(getattr(out, "mode", "unknown")), bool(getattr(self.quad, "armed", True)),
+                            alt, self.landed)
+
+    def send(self, cmd: VelocityCommand, frame=None) -> None:
+        """The command to the vehicle: the simulator steps the next window."""
+        sim, quad = self.sim, self.quad
+        if self.ugv_velocity is not None:
+            sim.set_ugv_velocity(*self.ugv_velocity)
+        if self.can_skip:
+            want = (self.render_takeoff or frame.mission_state not in ("idle", "takeoff")) \
+                and (self.render_after_land or not self.land_commanded)
+            if want != self.rendering:
+                sim.set_render_events(want)
+                self.rendering = want
+        if self.vehicle is None:
+            self.out = self.simlink.send(cmd)
+            return
+        link, vehicle = self.link, self.vehicle
+        link.send(cmd)
+        vehicle.poll(timeout_s=0.05, until_stamp_ms=link.last_stamp_ms())
+        out = self.out = self.simlink.send(vehicle.command_for_sim(int(frame.window.t1_us)))
+        p = out.T_world_uav[:3, 3]
+        landed_now = bool(getattr(quad, "landed", False)) if quad is not None else False
+        v = getattr(quad, "v_world", None) if quad is not None else None
+        if self.att_src is None:
+            vehicle.update_state(float(p[2]) - self.z_ground, landed_now, p, v, str(getattr(out, "mode", "")))
+        else:
+            self.sim_clock[0] = int(out.t1_us)  # before the ATTITUDE goes out: arrival >= its stamp
+            vehicle.update_state(float(p[2]) - self.z_ground, landed_now, p, v, str(getattr(out, "mode", "")),
+                                 **self.att_src.state_kwargs(out, quad))
+
+    land_commanded = False
+    """The mission has commanded PX4's land mode (set by the controller)."""
+
+    def close(self) -> None:
+        try:
+            if self.link is not None:
+                self.link.close()
+        finally:
+            if self.vehicle is not None:
+                self.vehicle.close()
+
+
+class ClosedLoopSource:
+    """The simulator in closed loop: the vehicle's current window, which the previous command made."""
+
+    seekable = False
+
+    def __init__(self, vehicle: SimulatedVehicle) -> None:
+        self.vehicle = vehicle
+
+    def ticks(self, t_from_us: int | None, window_us: int):
+        k = 0
+        att_src = self.vehicle.att_src
+        while True:
+            out = self.vehicle.out
+            att = att_src.sample(out) if att_src is not None else None
+            extra = {"T_world_uav": out.T_world_uav, "T_world_ugv": out.T_world_ugv,
+                     "mode": getattr(out, "mode", None), "target": None,
+                     "vio": getattr(out, "vio", None), "depth": getattr(out, "depth", None),
+                     "gps": getattr(out, "gps", None)}
+            yield Tick(Window(k, int(out.t0_us), int(out.t1_us), out.events), out.T_cam_body, att, extra)
+            k += 1
+
+
+class _Pilot:
+    """The controller of the closed loop: the mission, fed the vehicle's state and the UGV's motion.
+
+    Per window: the mission's command, the flight's score (:func:`_account`) and the UGV driver (before
+    the observers, so what it adds to ``frame.extra`` is logged).
+    """
+
+    def __init__(self, mission: Mission, vehicle: SimulatedVehicle, st: _Stats, cfg: Config, ugv_driver,
+                 ugv_feedforward: bool) -> None:
+        self.mission = mission
+        self.vehicle = vehicle
+        self.st = st
+        self.cfg = cfg
+        self.ugv_driver = ugv_driver
+        self.ugv_feedforward = ugv_feedforward
+        self.ff = None  # feed-forward of the UGV's own motion (the driver's last command)
+        self._reset = False
+
+    def command(self, frame: Frame) -> VelocityCommand:
+        mission, vehicle, result = self.mission, self.vehicle, frame.result
+        if vehicle.att_src is not None:
+            vehicle.att_src.used += int(bool(getattr(result, "attitude_used", False)))
+        t_us = int(frame.window.t1_us)
+        landed = vehicle.landed
+        vs = vehicle.state()
+        prev_state = mission.state
+        cmd = mission.step(result, t_us, vs, feedforward_cam=self.ff)
+        self._reset = mission.reset_estimator
+        mission.reset_estimator = False
+        _account(self.st, mission, prev_state, result, cmd, vehicle.out, t_us, landed, self.cfg)
+        vehicle.land_commanded = self.st.t_land_cmd_us is not None
+        frame.command = cmd
+        frame.mission_state = mission.state
+        frame.extra["target"] = mission.target
+        vw = self.ugv_driver(frame) if self.ugv_driver is not None else None
+        vehicle.ugv_velocity = vw
+        if vw is not None and self.ugv_feedforward:
+            lead = getattr(self.ugv_driver, "feedforward_command", None)
+            self.ff = feedforward_from_ugv(*(vw if lead is None else lead))
+        return cmd
+
+    def reset_requested(self) -> bool:
+        """The mission's divergence abort asks for a fresh estimator."""
+        return self._reset
+
+    def on_config(self, t_us: int, cfg: Config, changed) -> None:
+        self.mission.set_config(cfg.control)
+        self.cfg = cfg
+
+
+class _Stop:
+    """The end of a flight, tested after the observers: touchdown + a while, the simulator's end, the score."""
+
+    def __init__(self, st: _Stats, vehicle: SimulatedVehicle, duration_s: float | None,
+                 stop_after_touchdown_s: float | None, land_after_s: float | None) -> None:
+        self.st = st
+        self.vehicle = vehicle
+        self.duration_us = None if duration_s is None else int(round(duration_s * 1e6))
+        self.stop_after_touchdown_s = stop_after_touchdown_s
+        self.land_after_s = land_after_s
+
+    def __call__(self, frame: Frame) -> bool:
+        st, t_us = self.st, int(frame.window.t1_us)
+        if st.touchdown is not None and self.stop_after_touchdown_s is not None \
+                and t_us - st.touchdown["t_us"] >= self.stop_after_touchdown_s * 1e6:
+            return True
+        end_us = None if self.duration_us is None else self.vehicle.end_t0_us + self.duration_us
+        if getattr(self.vehicle.out, "done", False) or (end_us is not None and t_us >= end_us):
+            return True
+        return self.land_after_s is None and st.score_end_us is not None and st.t_tracking_us is not None \
+            and t_us - st.t_tracking_us >= st.score_end_us
+
+
+class _CommandLogObserver(Observer):
+    """Each window's command into the MCAP command log."""
+
+    def __init__(self, log: McapCommandLog) -> None:
+        self.log = log
+
+    def on_window(self, frame: Frame) -> None:
+        self.log.send(frame.command)
+
+    def close(self) -> None:
+        self.log.close()
+
+
+class _WindowBar(Observer):
+    """A tqdm bar in windows."""
+
+    def __init__(self, total: int | None) -> None:
         from tqdm import tqdm
 
-        bar = tqdm(total=None if end_us is None else (end_us - t_first) // window_us, unit="win", leave=False)
-    try:
-        while True:
-            if control is not None:
-                if control.stopped:
-                    break
-                new_cfg = control.take_config()
-                if new_cfg is not None:
-                    changed = pipe.set_config(new_cfg)
-                    mission.set_config(new_cfg.control)
-                    cfg = new_cfg
-                    obs.on_config(int(out.t1_us), new_cfg, changed if isinstance(changed, dict) else {})
-                if not control.wait_turn():
-                    continue
-            window = Window(index, int(out.t0_us), int(out.t1_us), out.events)
-            if att_src is None:
-                result = pipe.step(window)
-            else:
-                result = pipe.step(window, attitude=att_src.sample(out))
-                att_src.used += int(bool(getattr(result, "attitude_used", False)))
-            t_us = int(out.t1_us)
-            # vehicle state: from the MAVLink telemetry, or straight from the simulator
-            landed = bool(getattr(quad, "landed", False)) if quad is not None else (
-                str(getattr(out, "mode", "")) in ("disarmed", "armed"))
-            alt = float(out.T_world_uav[2, 3]) - z_ground
-            if vehicle is not None:
-                vs = link.vehicle_state()
-            else:
-                vs = VehicleState(str(getattr(out, "mode", "unknown")), bool(getattr(quad, "armed", True)),
-                                  alt, landed)
-            prev_state = mission.state
-            cmd = mission.step(result, t_us, vs, feedforward_cam=ff)
-            if mission.reset_estimator:
-                mission.reset_estimator = False
-                pipe.reset()
-                obs.on_log(t_us, "warn", "pipeline reset (mission divergence abort)")
-            _account(st, mission, prev_state, result, cmd, out, t_us, landed, cfg)
-            frame = Frame(window=window, result=result, command=cmd, mission_state=mission.state,
-                          truth_T_cam_body=out.T_cam_body,
-                          extra={"T_world_uav": out.T_world_uav, "T_world_ugv": out.T_world_ugv,
-                                 "mode": getattr(out, "mode", None), "target": mission.target,
-                                 "vio": getattr(out, "vio", None), "depth": getattr(out, "depth", None),
-                                 "gps": getattr(out, "gps", None)})
-            # the driver runs before the observers so what it adds to frame.extra (map updates) is logged
-            vw = ugv_driver(frame) if ugv_driver is not None else None
-            obs.on_window(frame)
-            if vw is not None:
-                sim.set_ugv_velocity(*vw)
-                if ugv_feedforward:
-                    lead = getattr(ugv_driver, "feedforward_command", None)
-                    ff = feedforward_from_ugv(*(vw if lead is None else lead))
-            if log is not None:
-                log.send(cmd)
-            if bar is not None:
-                bar.update(1)
-            index += 1
-            if st.touchdown is not None and stop_after_touchdown_s is not None \
-                    and t_us - st.touchdown["t_us"] >= stop_after_touchdown_s * 1e6:
-                break
-            if getattr(out, "done", False) or (end_us is not None and t_us >= end_us):
-                break
-            if land_after_s is None and st.score_end_us is not None and st.t_tracking_us is not None \
-                    and t_us - st.t_tracking_us >= st.score_end_us:
-                break
-            # the command goes to the vehicle for the next window
-            if can_skip:
-                want = (render_takeoff or mission.state not in ("idle", "takeoff")) \
-                    and (render_after_land or st.t_land_cmd_us is None)
-                if want != rendering:
-                    sim.set_render_events(want)
-                    rendering = want
-            if vehicle is not None:
-                link.send(cmd)
-                vehicle.poll(timeout_s=0.05, until_stamp_ms=link.last_stamp_ms())
-                vcmd = vehicle.command_for_sim(t_us)
-                out = simlink.send(vcmd)
-                p = out.T_world_uav[:3, 3]
-                landed_now = bool(getattr(quad, "landed", False)) if quad is not None else False
-                v = getattr(quad, "v_world", None) if quad is not None else None
-                if att_src is None:
-                    vehicle.update_state(float(p[2]) - z_ground, landed_now, p, v, str(getattr(out, "mode", "")))
-                else:
-                    sim_clock[0] = int(out.t1_us)  # before the ATTITUDE goes out: arrival >= its stamp
-                    vehicle.update_state(float(p[2]) - z_ground, landed_now, p, v, str(getattr(out, "mode", "")),
-                                         **att_src.state_kwargs(out, quad))
-            else:
-                out = simlink.send(cmd)
-            if realtime:
-                ahead = (int(out.t1_us) - t_first) * 1e-6 - (time.perf_counter() - wall0)
-                if ahead > 0:
-                    time.sleep(ahead)
-    finally:
-        if bar is not None:
-            bar.close()
-        if log is not None:
-            log.close()
-        if link is not None:
-            link.close()
-        if vehicle is not None:
-            vehicle.close()
-        obs.close()
-    wall_s = time.perf_counter() - wall0
-    sim_s = index * window_us * 1e-6
-    out_summary = _summary(st, mission, index, sim_s, wall_s, scenario, seed, mavlink, link)
-    if att_src is not None:
-        out_summary.update(att_src.summary())
-    return out_summary
+        self.bar = tqdm(total=total, unit="win", leave=False)
+
+    def on_window(self, frame: Frame) -> None:
+        self.bar.update(1)
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 class _AttitudeSource:
