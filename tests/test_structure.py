@@ -22,7 +22,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/bench/io.py run",
         "evperiscope/bench/pipeline.py run",
         "evperiscope/bench/viz.py run",
-        "evperiscope/cli/run.py main",
         "evperiscope/control/mission.py _step",
         "evperiscope/eval/mapping.py run_orchard",
         "evperiscope/io/ros2.py messages",

@@ -218,7 +218,7 @@ def test_command_preview_logs_what_the_controller_would_send(tmp_path):
     from dataclasses import replace as dc_replace
 
     from evperiscope.control.controller import VelocityController
-    from evperiscope.viz.session import CommandPreview
+    from evperiscope.control.preview import CommandPreview
 
     cam, cfg = default_camera(), Config()
     frames = [dc_replace(f, command=None) for f in synthetic_frames(12, cam, seed=6)]
@@ -232,7 +232,7 @@ def test_command_preview_logs_what_the_controller_would_send(tmp_path):
         if i == 6:
             prev.on_config(f.result.t0_us, stiffer, {})
             ref.set_config(stiffer.control)
-        prev.on_window(f)
+        f.command = prev.command(f)
         obs.on_window(f)
         c = ref.update(f.result, f.result.t1_us)
         assert f.command == c
@@ -247,12 +247,8 @@ def test_command_preview_logs_what_the_controller_would_send(tmp_path):
     assert all(base[i] == frames[i].command for i in range(6))
     # a seek (time going back) restarts the controller: the same command as a fresh one
     again = dc_replace(frames[3], command=None)
-    prev.on_window(again)
-    assert again.command == VelocityController(stiffer.control).update(frames[3].result, frames[3].result.t1_us)
-    # a closed loop's own command is left alone
-    sent = dc_replace(frames[4], command=frames[0].command)
-    prev.on_window(sent)
-    assert sent.command is frames[0].command
+    assert prev.command(again) == VelocityController(stiffer.control).update(frames[3].result,
+                                                                             frames[3].result.t1_us)
 
 
 def test_image_decimation(tmp_path):

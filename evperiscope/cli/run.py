@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 
@@ -39,62 +38,6 @@ def register(sub) -> None:
     p.set_defaults(func=main)
 
 
-class _Exporter:
-    """Observer that writes the TUM trajectory and the centroid CSV."""
-
-    def __init__(self, tum_path: str | None, csv_path: str | None, n: int) -> None:
-        from ..observe import Observer  # noqa: F401 - protocol documented there
-
-        self.tum_path = tum_path
-        self.csv = open(csv_path, "w") if csv_path else None  # noqa: SIM115 - closed in close()
-        self.n = n
-        self.t_us: list[int] = []
-        self.T: list = []
-        if self.csv is not None:
-            cols = ["t_s"] + [f"{a}{i}" for i in range(n) for a in ("u", "v")]
-            self.csv.write(",".join(cols) + "\n")
-
-    def on_start(self, info) -> None:
-        pass
-
-    def on_log(self, t_us, level, text) -> None:
-        pass
-
-    def on_config(self, t_us, config, changed) -> None:
-        pass
-
-    def on_window(self, frame) -> None:
-        r = frame.result
-        if self.csv is not None:
-            c = r.ordered_centroids if r.ordered_centroids.shape[0] == self.n else r.raw_centroids
-            vals = [f"{r.t1_us * 1e-6:.6f}"]
-            for i in range(self.n):
-                for j in range(2):
-                    v = float(c[i, j]) if i < c.shape[0] else math.nan
-                    vals.append("nan" if not math.isfinite(v) else f"{v:.3f}")
-            self.csv.write(",".join(vals) + "\n")
-        if self.tum_path and r.pose_valid and r.T_cam_body is not None:
-            self.t_us.append(r.t1_us)
-            self.T.append(r.T_cam_body)
-
-    def close(self) -> None:
-        if self.csv is not None:
-            self.csv.close()
-            self.csv = None
-        if self.tum_path:
-            write_tum_file(self.tum_path, self.t_us, self.T)
-
-
-def write_tum_file(path, t_us, T) -> None:
-    import numpy as np
-
-    T = np.asarray(T, dtype=float).reshape(-1, 4, 4)
-    t = np.asarray(t_us, dtype=np.int64)
-    from ..io.tum import write_tum
-
-    write_tum(path, t, T, comment="evperiscope run: estimated T_cam_body (t x y z qx qy qz qw)")
-
-
 def _camera(args, src):
     from ..camera import default_camera, load_calibration
 
@@ -109,12 +52,11 @@ def _camera(args, src):
     return default_camera(), "the default DVXplorer Micro calibration"
 
 
-def main(args) -> int:
+def _open(args):
+    """The source (closed), its quick summary, the config and the camera (with where it came from)."""
     from ..config import load_config
     from ..errors import CalibrationError, InputError
     from ..io.base import open_source
-    from ..pipeline import Pipeline
-    from ..runtime import RunControl, Runner, read_ground_truth
 
     cfg = load_config(args.config)
     if args.rotors is not None:
@@ -132,7 +74,13 @@ def main(args) -> int:
         cam_from += f" (its model scaled from {cam.width}x{cam.height} to the sensor's {info.width}x{info.height}; " \
                     "give --calib for this camera's own)"
         cam = cam.with_size(info.width, info.height)
-    pipeline = Pipeline(cfg, cam, detect_only=args.detect_only)
+    return src, info, cfg, cam, cam_from
+
+
+def _time_range(args, info):
+    """``--start`` / ``--end`` as absolute microseconds (None: the recording's own ends)."""
+    from ..errors import InputError
+
     t0 = info.t_start_us
     t_start = t_end = None
     if args.start is not None:
@@ -145,6 +93,48 @@ def main(args) -> int:
         t_end = int(t0 + args.end * 1e6)
     if t_start is not None and t_end is not None and t_end <= t_start:
         raise InputError(f"--end ({args.end} s) must come after --start ({args.start} s)")
+    return t_start, t_end
+
+
+def _describe(info) -> str:
+    """The recording's size for the first line: events (or messages) and duration."""
+    if getattr(info, "exact", True):
+        what = f"{info.n_events or '?'} events"
+    elif "event_messages" in info.extra:  # a bag's summary: messages counted, events estimated (info counts)
+        what = f"{info.extra['event_messages']} event messages (about {info.n_events:,} events)"
+    else:  # HDF5 / AEDAT4 / RAW quick summaries: no message count
+        what = f"about {info.n_events:,} events"
+    if info.t_start_us is not None and info.t_end_us is not None:
+        what += f" over {info.duration_s:.2f} s"
+    return what
+
+
+def _observers_and_controller(args, cfg, cam, control):
+    """The exporters and viewers the flags ask for; with a viewer, the command preview as the controller."""
+    from ..runtime.exporters import TumCsvExporter
+
+    observers = []
+    if args.export_tum or args.export_centroids:
+        observers.append(TumCsvExporter(args.export_tum, args.export_centroids, cfg.geometry.n_rotors))
+    if not (args.rrd or args.serve or args.tune):
+        return observers, None
+    from ..control.preview import CommandPreview
+    from ..viz.session import build_observers
+
+    observers += build_observers(rrd=args.rrd, serve=args.serve, tune=args.tune,
+                                 image_every=args.image_every, camera=cam, config=cfg, control=control,
+                                 name=Path(args.source).name)
+    return observers, CommandPreview(cfg)
+
+
+def main(args) -> int:
+    from ..errors import InputError
+    from ..pipeline import Pipeline
+    from ..runtime import RunControl, Runner, read_ground_truth
+
+    src, info, cfg, cam, cam_from = _open(args)
+    pipeline = Pipeline(cfg, cam, detect_only=args.detect_only)
+    t_start, t_end = _time_range(args, info)
     attitude = None
     if args.attitude_topic:
         from ..estimation.attitude import read_attitude
@@ -157,32 +147,15 @@ def main(args) -> int:
     if args.paused and not args.tune:
         raise InputError("--paused needs --tune (the panel's Resume and Single step buttons)")
     control = RunControl(paused=args.paused)
-    observers = []
-    if args.export_tum or args.export_centroids:
-        observers.append(_Exporter(args.export_tum, args.export_centroids, cfg.geometry.n_rotors))
-    if args.rrd or args.serve or args.tune:
-        from ..viz.session import build_observers
-
-        observers += build_observers(rrd=args.rrd, serve=args.serve, tune=args.tune,
-                                     image_every=args.image_every, camera=cam, config=cfg, control=control,
-                                     name=Path(args.source).name, preview_commands=True)
-    if getattr(info, "exact", True):
-        what = f"{info.n_events or '?'} events"
-    elif "event_messages" in info.extra:  # a bag's summary: messages counted, events estimated (info counts)
-        what = f"{info.extra['event_messages']} event messages (about {info.n_events:,} events)"
-    else:  # HDF5 / AEDAT4 / RAW quick summaries: no message count
-        what = f"about {info.n_events:,} events"
-    if info.t_start_us is not None and info.t_end_us is not None:
-        what += f" over {info.duration_s:.2f} s"
-    print(f"evperiscope run: {Path(args.source).name}: {info.format}, {what}, "
+    observers, preview = _observers_and_controller(args, cfg, cam, control)
+    print(f"evperiscope run: {Path(args.source).name}: {info.format}, {_describe(info)}, "
           f"camera from {cam_from}, {cfg.geometry.n_rotors} rotors"
           + (", ground truth found" if gt is not None else "")
           + (f", attitude input {args.attitude_topic} ({attitude.expected} messages)" if attitude is not None else ""),
           file=sys.stderr)
     runner = Runner(src, pipeline, observers, control=control, realtime=args.realtime or args.tune,
-                    t_start_us=t_start,
-                    t_end_us=t_end, ground_truth=gt, name=Path(args.source).name,
-                    progress=not args.no_progress and sys.stderr.isatty(), attitude=attitude)
+                    t_start_us=t_start, t_end_us=t_end, ground_truth=gt, name=Path(args.source).name,
+                    progress=not args.no_progress and sys.stderr.isatty(), attitude=attitude, controller=preview)
     try:
         summary = runner.run()
     finally:

@@ -20,39 +20,6 @@ from ..observe import Observer
 DEFAULT_IMAGE_EVERY = 1
 
 
-class CommandPreview(Observer):
-    """What the velocity controller would command for each replayed window (``frame.command``).
-
-    A replay (``evperiscope run``) flies nothing, but the commands the PID controller
-    (:class:`~evperiscope.control.controller.VelocityController`, the run's ``control`` config) computes
-    from each window's estimate are what a tuning session needs to see: this observer, placed before the
-    viewers, fills ``frame.command`` when it is empty, follows config changes (the panel's PID gains and
-    target apply at the next window) and restarts the controller when the time goes back (a seek).
-    """
-
-    def __init__(self, config: Any = None) -> None:
-        from ..config import Config
-        from ..control.controller import VelocityController
-
-        self.cfg = config if config is not None else Config()
-        self.controller = VelocityController(self.cfg.control)
-        self._last_t_us: int | None = None
-
-    def on_config(self, t_us, config, changed) -> None:
-        if config is not None:
-            self.cfg = config
-            self.controller.set_config(config.control)
-
-    def on_window(self, frame) -> None:
-        if frame.command is not None:  # a closed loop already sent one
-            return
-        t_us = int(frame.result.t1_us)
-        if self._last_t_us is not None and t_us <= self._last_t_us:
-            self.controller.reset()
-        self._last_t_us = t_us
-        frame.command = self.controller.update(frame.result, t_us)
-
-
 class _SessionEnd(Observer):
     """Last observer of a session: optionally waits, then stops the servers."""
 
@@ -80,7 +47,7 @@ def build_observers(rrd: str | Path | None = None, serve: bool = False, tune: bo
                     image_every: int | None = None, camera: Any = None, config: Any = None,
                     control: Any = None, name: str | None = None, *, hold: bool | None = None,
                     tune_port: int = 0, save_path: str | Path | None = None,
-                    stream=None, preview_commands: bool = False) -> list[Observer]:
+                    stream=None) -> list[Observer]:
     """Observers for a run: a Rerun recording (file and / or live viewer) and a tuning panel.
 
     rrd: save a recording there (opens with the default blueprint).
@@ -88,7 +55,6 @@ def build_observers(rrd: str | Path | None = None, serve: bool = False, tune: bo
     tune: start the viser tuning panel on 127.0.0.1 (URL printed); needs ``control``.
     image_every: log decay / mask images every N windows (default 1 = every window).
     hold: wait for Enter before stopping the servers at the end (default: when stdin is a terminal).
-    preview_commands: first a :class:`CommandPreview` (a replay: log the commands the controller would send).
     """
     stream = stream or sys.stderr
     if image_every is not None and int(image_every) < 1:
@@ -100,8 +66,6 @@ def build_observers(rrd: str | Path | None = None, serve: bool = False, tune: bo
     stoppables: list = []
     urls: list[str] = []
     bridge = None
-    if preview_commands:
-        observers.append(CommandPreview(config))
     try:
         if rrd is not None or serve:
             from .rerun_bridge import RerunObserver
