@@ -248,7 +248,7 @@ def test_bench_pipeline_reports_target_ratio_and_meets_columns(inline):
     "meets" columns and the ratio; stored windows (default) or generated just before timing (--inline)."""
     import argparse
 
-    from evperiscope.bench import pipeline as bp
+    from evperiscope.cli import bench_pipeline as bp
 
     ap = argparse.ArgumentParser()
     bp.add_arguments(ap)

@@ -20,8 +20,6 @@ ROOT = Path(__file__).resolve().parents[1] / "evperiscope"
 KNOWN: dict[str, set[str]] = {
     "functions over the line limit": {
         "evperiscope/bench/io.py run",
-        "evperiscope/bench/pipeline.py run",
-        "evperiscope/bench/viz.py run",
         "evperiscope/control/mission.py _step",
         "evperiscope/eval/mapping.py run_orchard",
         "evperiscope/io/ros2.py messages",
@@ -35,9 +33,7 @@ KNOWN: dict[str, set[str]] = {
     "layer violations": {
         "evperiscope.bench.io declares command-line arguments (argparse only in cli/)",
         "evperiscope.bench.mapping declares command-line arguments (argparse only in cli/)",
-        "evperiscope.bench.pipeline declares command-line arguments (argparse only in cli/)",
         "evperiscope.bench.sim declares command-line arguments (argparse only in cli/)",
-        "evperiscope.bench.viz declares command-line arguments (argparse only in cli/)",
         "evperiscope.estimation.attitude imports evperiscope.io.ros1 (estimation -> io)",
         "evperiscope.estimation.attitude imports evperiscope.io.ros2 (estimation -> io)",
         "evperiscope.eval.control declares command-line arguments (argparse only in cli/)",
@@ -46,7 +42,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope.eval.mapping declares command-line arguments (argparse only in cli/)",
         "evperiscope.eval.navigation declares command-line arguments (argparse only in cli/)",
         "evperiscope.eval.navigation imports argparse (argparse only in cli/)",
-        "evperiscope.eval.pose declares command-line arguments (argparse only in cli/)",
         "evperiscope.mapping.localization imports evperiscope.runtime.closed_loop (mapping -> runtime)",
         "evperiscope.mapping.localization imports evperiscope.control.controller (mapping -> control)",
         "evperiscope.mapping.localization imports evperiscope.runtime (mapping -> runtime)",

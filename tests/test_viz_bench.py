@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from evperiscope.bench import viz as bench_viz
+from evperiscope.cli import bench_viz
 
 
 def test_bench_viz_reports_every_figure():

@@ -16,10 +16,9 @@ from numba import njit
 
 from ..camera import CameraModel, default_camera
 from ..events import EVENT_DTYPE, Window
+from ..observe import Observer
 from ..perception.fastdecay import SECTIONS, cycles_per_second
 from ..sim.synthetic import hover_windows
-
-HELP = "per-stage pipeline timings at 0.2, 1, 5, 20, 100 Mev/s and the speed-up over the paper's baseline"
 
 
 # ---------------------------------------------------------------- the paper, straightforwardly
@@ -197,20 +196,6 @@ class _CpuTimed:
         return self.state.section_cycles.copy()
 
 
-def add_arguments(parser) -> None:
-    parser.add_argument("--windows", type=int, default=150,
-                        help="timed windows per rate (default 150; fewer at 100 Mev/s: a third)")
-    parser.add_argument("--rates", type=float, nargs="+", default=[0.2, 1, 5, 20, 100],
-                        help="event rates in Mev/s (default 0.2 1 5 20 100)")
-    parser.add_argument("--altitude", type=float, default=1.5, help="hover altitude of the synthetic UAV (m)")
-    parser.add_argument("--no-baseline", action="store_true", help="skip the straightforward baseline")
-    parser.add_argument("--inline", action="store_true",
-                        help="generate each window just before it is timed (the generator's numpy work then "
-                             "evicts the pipeline's state from the caches between windows, like a reader "
-                             "decoding on the same core); default: each rate's timed windows are generated "
-                             "first and stepped in turns of %d windows by ours and the baseline" % BLOCK)
-
-
 NOISE_FRACTION = 0.05
 NOISE_CAP_EV_S = 5e5
 """Background noise of the synthetic streams: 5 % of the rate, at most 0.5 Mev/s (a sensor's own noise
@@ -226,6 +211,31 @@ BLOCK = 10
 """Stored windows are stepped in blocks of this many, ours then the baseline."""
 
 
+class _OursTimes(Observer):
+    """Our pipeline's stage times per window after the ``warm`` first ones (wall, the decay's and the
+    step's thread CPU time, the decay kernel's sections), valid poses and events."""
+
+    def __init__(self, timed: _CpuTimed, warm: int) -> None:
+        self.timed = timed
+        self.warm = warm
+        self.ours: dict[str, list[float]] = {k: [] for k in STAGES}
+        self.sections: list[np.ndarray] = []
+        self.valid = 0
+        self.n_ev = 0
+
+    def on_window(self, frame) -> None:
+        w, r = frame.window, frame.result
+        if w.index < self.warm:
+            return
+        self.valid += int(r.pose_valid)
+        self.n_ev += len(w)
+        for k in WALL:
+            self.ours[k].append(r.timings_ms[k])
+        self.ours["decay cpu"].append(self.timed.last_ms)
+        self.ours["cpu"].append(frame.step_cpu_s * 1e3)
+        self.sections.append(self.timed.sections())
+
+
 def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, warm: int = 40,
                inline: bool = False):
     """Ours and the baseline on the same seeded stream.
@@ -237,31 +247,16 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
     stream, then the baseline over the regenerated stream).
     """
     from ..pipeline import Pipeline
+    from ..runtime import RunLoop, WindowSource
 
     pl = Pipeline()
     timed = _CpuTimed(pl.decay_state)
     pl.decay_state.window = timed  # instance attribute: only this pipeline's decay calls are timed
-    ours: dict[str, list[float]] = {k: [] for k in STAGES}
+    acc = _OursTimes(timed, warm)
+    loop = RunLoop(pl, [acc])
     theirs: dict[str, list[float]] = {k: [] for k in STAGES}
     floor: list[float] = []
-    sections: list[np.ndarray] = []
-    valid = 0
-    n_ev = 0
     base = BaselinePipeline() if baseline else None
-
-    def step_ours(w):
-        nonlocal valid, n_ev
-        c0 = time.thread_time()
-        r = pl.step(w)
-        c1 = time.thread_time()
-        if w.index >= warm:
-            valid += int(r.pose_valid)
-            n_ev += len(w)
-            for k in WALL:
-                ours[k].append(r.timings_ms[k])
-            ours["decay cpu"].append(timed.last_ms)
-            ours["cpu"].append((c1 - c0) * 1e3)
-            sections.append(timed.sections())
 
     def step_base(w):
         c0 = time.thread_time()
@@ -274,8 +269,7 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
             theirs["cpu"].append((c1 - c0) * 1e3)
 
     if inline:
-        for w, _T in _windows(rate_mev, warm + n_timed, altitude):
-            step_ours(w)
+        loop.run(WindowSource(w for w, _T in _windows(rate_mev, warm + n_timed, altitude)))
         if base is not None:
             for w, _T in _windows(rate_mev, warm + n_timed, altitude):
                 step_base(w)
@@ -283,7 +277,7 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
         stored = []
         for w, _T in _windows(rate_mev, warm + n_timed, altitude):
             if w.index < warm:
-                step_ours(w)
+                loop.run(WindowSource([w]))
                 if base is not None:
                     step_base(w)
             else:
@@ -291,14 +285,62 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
         for b0 in range(0, len(stored), BLOCK):
             # blocks of consecutive windows, each implementation in turn (both see the same load drift;
             # within a block each keeps its own state in cache, as when it runs alone)
-            for w in stored[b0:b0 + BLOCK]:
-                step_ours(w)
+            loop.run(WindowSource(stored[b0:b0 + BLOCK]))
             if base is not None:
                 for w in stored[b0:b0 + BLOCK]:
                     step_base(w)
         # the memory floor last, over the same windows in the same order (by then back in main memory)
         floor = read_floor_ms(stored)
+    ours, valid, n_ev, sections = acc.ours, acc.valid, acc.n_ev, acc.sections
     return ours, theirs, valid, n_ev / max(n_timed, 1), floor, np.array(sections).reshape(-1, len(SECTIONS))
+
+
+def _rate_rows(rate: float, n: int, args, hz: float, targets: dict, tables) -> dict:
+    """Time one rate (``n`` windows) and add its rows to the stage, per-event, section and ratio tables."""
+    tab, per_ev, sec, ratio = tables
+    ours, theirs, valid, ev_per_win, floor, cyc = _time_rate(rate, n, args.altitude, not args.no_baseline,
+                                                                inline=args.inline)
+
+    def fmt(d):
+        return [f"{np.median(d[k]):.3f} / {np.percentile(d[k], 95):.3f}" for k in STAGES]
+
+    tab.add(f"{rate:g}", "ours", *fmt(ours), round(100.0 * valid / n, 1))
+    dc = float(np.median(ours["decay cpu"]))
+    per_ev.add(f"{rate:g}", int(round(ev_per_win)), round(dc, 4), round(dc * 1e6 / max(ev_per_win, 1), 1),
+               round(float(np.median(np.subtract(ours["cpu"], ours["decay cpu"]))), 4))
+    sec_ms = np.median(cyc, axis=0) / hz * 1e3 if cyc.shape[0] else np.full(len(SECTIONS), np.nan)
+    sec.add(f"{rate:g}", *[round(float(v), 4) for v in sec_ms], round(float(np.median(floor)), 4) if floor else "-")
+    entry = {"ours": {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
+                      for k, v in ours.items()}, "windows": n, "events_per_window": ev_per_win,
+             "read_events_ms": float(np.median(floor)) if floor else None,
+             "decay_sections_ms": {k: float(v) for k, v in zip(SECTIONS, sec_ms)}}
+    mo = float(np.median(ours["total"]))
+    co = float(np.median(ours["cpu"]))
+    mb = cb = math.nan
+    if theirs["total"]:
+        tab.add(f"{rate:g}", "baseline", *fmt(theirs), "")
+        entry["baseline"] = {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
+                             for k, v in theirs.items()}
+        mb = float(np.median(theirs["total"]))
+        cb = float(np.median(theirs["cpu"]))
+    tgt = targets.get(float(rate))
+    meets = meets_cpu = tstr = ""
+    if tgt is not None:
+        pick = (lambda v: float(np.median(v))) if tgt[0] == "median" else (lambda v: float(np.percentile(v, 95)))
+        meets = "yes" if pick(ours["total"]) <= tgt[1] else "NO"
+        meets_cpu = "yes" if pick(ours["cpu"]) <= tgt[1] else "NO"
+        tstr = f"{tgt[0]} <= {tgt[1]:g}"
+    r = mb / mo if mo > 0 and math.isfinite(mb) else math.nan
+    rc = cb / co if co > 0 and math.isfinite(cb) else math.nan
+
+    def num(v, d):
+        return round(v, d) if math.isfinite(v) else "-"
+
+    ratio.add(f"{rate:g}", num(mo, 4), num(mb, 3), num(r, 1), num(co, 4), num(cb, 3), num(rc, 1), tstr, meets,
+              meets_cpu)
+    entry["cpu_ratio"] = rc
+    entry["ratio"] = r
+    return entry
 
 
 def run(args):
@@ -325,49 +367,7 @@ def run(args):
     data = {"random_read_ns": {"dependent": dep, "independent": ind}}
     for rate in args.rates:
         n = max(20, args.windows // 3) if rate >= 50 else args.windows
-        ours, theirs, valid, ev_per_win, floor, cyc = _time_rate(rate, n, args.altitude, not args.no_baseline,
-                                                                    inline=args.inline)
-
-        def fmt(d):
-            return [f"{np.median(d[k]):.3f} / {np.percentile(d[k], 95):.3f}" for k in STAGES]
-
-        tab.add(f"{rate:g}", "ours", *fmt(ours), round(100.0 * valid / n, 1))
-        dc = float(np.median(ours["decay cpu"]))
-        per_ev.add(f"{rate:g}", int(round(ev_per_win)), round(dc, 4), round(dc * 1e6 / max(ev_per_win, 1), 1),
-                   round(float(np.median(np.subtract(ours["cpu"], ours["decay cpu"]))), 4))
-        sec_ms = np.median(cyc, axis=0) / hz * 1e3 if cyc.shape[0] else np.full(len(SECTIONS), np.nan)
-        sec.add(f"{rate:g}", *[round(float(v), 4) for v in sec_ms], round(float(np.median(floor)), 4) if floor else "-")
-        entry = {"ours": {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
-                          for k, v in ours.items()}, "windows": n, "events_per_window": ev_per_win,
-                 "read_events_ms": float(np.median(floor)) if floor else None,
-                 "decay_sections_ms": {k: float(v) for k, v in zip(SECTIONS, sec_ms)}}
-        mo = float(np.median(ours["total"]))
-        co = float(np.median(ours["cpu"]))
-        mb = cb = math.nan
-        if theirs["total"]:
-            tab.add(f"{rate:g}", "baseline", *fmt(theirs), "")
-            entry["baseline"] = {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
-                                 for k, v in theirs.items()}
-            mb = float(np.median(theirs["total"]))
-            cb = float(np.median(theirs["cpu"]))
-        tgt = targets.get(float(rate))
-        meets = meets_cpu = tstr = ""
-        if tgt is not None:
-            pick = (lambda v: float(np.median(v))) if tgt[0] == "median" else (lambda v: float(np.percentile(v, 95)))
-            meets = "yes" if pick(ours["total"]) <= tgt[1] else "NO"
-            meets_cpu = "yes" if pick(ours["cpu"]) <= tgt[1] else "NO"
-            tstr = f"{tgt[0]} <= {tgt[1]:g}"
-        r = mb / mo if mo > 0 and math.isfinite(mb) else math.nan
-        rc = cb / co if co > 0 and math.isfinite(cb) else math.nan
-
-        def num(v, d):
-            return round(v, d) if math.isfinite(v) else "-"
-
-        ratio.add(f"{rate:g}", num(mo, 4), num(mb, 3), num(r, 1), num(co, 4), num(cb, 3), num(rc, 1), tstr, meets,
-                  meets_cpu)
-        entry["cpu_ratio"] = rc
-        entry["ratio"] = r
-        data[f"{rate:g}"] = entry
+        data[f"{rate:g}"] = _rate_rows(rate, n, args, hz, targets, (tab, per_ev, sec, ratio))
     rep.data = data
     inline = args.inline
     rep.notes.append("synthetic hover at %.1f m: 4 two-blade propellers (own speeds) plus uniform noise "

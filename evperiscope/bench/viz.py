@@ -35,20 +35,6 @@ from pathlib import Path
 
 import numpy as np
 
-HELP = "cost of Rerun logging: full rate vs the pipeline alone, replay at --image-every 10 vs real time"
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--scenario", default="hover-1m", help="simulator scenario (default hover-1m)")
-    p.add_argument("--duration", type=float, default=1.5, metavar="S", help="simulated seconds (default 1.5)")
-    p.add_argument("--image-every", type=int, default=10, metavar="N", help="image decimation of the replay (10)")
-    p.add_argument("--synthetic", action="store_true", help="skip the simulator: synthetic events in memory")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--repeats", type=int, default=1, metavar="R",
-                   help="interleaved runs of each setting, the fastest kept (default 1)")
-    p.add_argument("--map-frames", type=int, default=20, metavar="N",
-                   help="depth frames of the map-logging figure (0 skips it; default 20)")
-
 
 def _source_factory(args, tmp: Path, notes: list[str]):
     """A callable returning a fresh EventSource, its ground truth, and a label."""
@@ -126,16 +112,19 @@ def _image_costs(make_source, cam, n_max: int = 120) -> dict:
     """ms per logged window of the image path's steps, over the recording's first windows (the run loop's
     steps in its own thread's CPU time: the reader thread does not count)."""
     from ..config import Config
-    from ..events import iter_windows
+    from ..observe import Observer
     from ..pipeline import Pipeline
+    from ..runtime import RecordingSource, RunLoop
     from ..viz.imaging import DecayJpeg, decay_source, encode_mask, mask_source
 
-    pl = Pipeline(Config(), cam)
     items, snap_s, scaled_s, box_s, dense_s = [], [], [], [], []
     tt = time.thread_time
-    with make_source() as src:
-        for win in iter_windows(src.chunks(), pl.config.perception.window_us):
-            r = pl.step(win)
+
+    class _Costs(Observer):
+        """The image path's steps on each window, right after its step (the first read of its state)."""
+
+        def on_window(self, frame) -> None:
+            r = frame.result
             # odd windows: the bridge's way (the uint8 image at once, capture(scaled=True)); even ones: a copy
             # of the state (what other viewers take); each the first read of the state after the step
             scaled = bool(len(items) % 2)
@@ -156,8 +145,9 @@ def _image_costs(make_source, cam, n_max: int = 120) -> dict:
                 if png_box != png_dense:
                     raise RuntimeError("bench viz: the mask box's PNG differs from the dense mask's")
             items.append((d, None if m is None else np.array(m)))
-            if len(items) >= n_max:
-                break
+
+    with make_source() as src:
+        RunLoop(Pipeline(Config(), cam), [_Costs()], stop=lambda frame: len(items) >= n_max).run(RecordingSource(src))
     n = max(len(items), 1)
 
     def med(v):
@@ -258,94 +248,20 @@ def run(args):
             dec_obs = RerunObserver(dec_rrd, image_every=args.image_every)
             runs["dec"].append(_timed_run(make_source, cam, gt, [dec_obs]))
         best = {k: min(v, key=lambda r: r[0]) for k, v in runs.items()}
-        (base_s, summ), (full_s, full_summ), (dec_s, dec_summ) = best["base"], best["full"], best["dec"]
-        n = max(summ["windows"], 1)
-        rec_s = duration_s if duration_s > 0 else n * 0.005
-
-        ratio = full_s / base_s if base_s > 0 else float("nan")
-        rt_factor = rec_s / dec_s if dec_s > 0 else float("nan")
-        t = rep.table(f"{label}: {n} windows of 5 ms ({summ['events'] / max(rec_s, 1e-9) / 1e6:.1f} Mev/s), "
-                      f"recording {rec_s:.2f} s",
-                      ["run", "wall s", "ms / window", "vs pipeline", "x real time", "rrd MB", "target", "ok"])
-        t.add("pipeline alone", base_s, 1e3 * base_s / n, 1.0, rec_s / base_s, "-", "-", "-")
-        t.add("+ Rerun, everything at full rate (grey decay JPEG)", full_s, 1e3 * full_s / n, ratio, rec_s / full_s,
-              full_rrd.stat().st_size / 1e6, "<= 3x pipeline", bool(ratio <= 3.0))
-        t.add(f"+ Rerun, --image-every {args.image_every} (inferno)", dec_s, 1e3 * dec_s / n, dec_s / base_s, rt_factor,
-              dec_rrd.stat().st_size / 1e6, ">= 2x real time", bool(rt_factor >= 2.0))
-        import os
-
-        n_cpu = os.cpu_count() or 1
-        tc = rep.table(f"CPU time of the same runs ({n_cpu} cores): what an idle machine could reach",
-                       ["run", "CPU ms / window (all threads)", "run loop thread", "idle estimate x real time"])
-        idle = {}
-        for key, label_, sm in (("base", "pipeline alone", summ), ("full", "+ everything at full rate", full_summ),
-                                ("dec", f"+ --image-every {args.image_every}", dec_summ)):
-            bound = max(sm["loop_cpu_s"], sm["cpu_s"] / n_cpu)  # the run loop's thread, or every core busy
-            idle[key] = rec_s / bound if bound > 0 else float("nan")
-            tc.add(label_, 1e3 * sm["cpu_s"] / n, 1e3 * sm["loop_cpu_s"] / n, idle[key])
-        notes.append("idle estimate: recording length / max(run-loop thread CPU, all-thread CPU / cores), an upper "
-                     "bound on an idle machine (it ignores the GIL and memory bandwidth); full rate vs pipeline by "
-                     f"the same estimate: {idle['base'] / idle['full']:.2f}x")
-        rep.data.update({"cpu_ms_per_window": {k: 1e3 * v[1]["cpu_s"] / n for k, v in best.items()},
-                         "loop_cpu_ms_per_window": {k: 1e3 * v[1]["loop_cpu_s"] / n for k, v in best.items()},
-                         "idle_estimate_x_realtime": idle})
-        t2 = rep.table("Rerun SDK cost (this machine), per row", ["what", "us / row", "speed-up"])
-        m = measure_series_logging(2000)
-        t2.add("scalar series: rr.log per row (set_time + log)", m["log_us"], 1.0)
-        t2.add("scalar series: rr.send_columns, one batch", m["columns_us"], m["log_us"] / m["columns_us"])
-        mi = measure_image_logging(300)
-        t2.add("16 kB JPEG: rr.log per image", mi["image_log_us"], 1.0)
-        t2.add("16 kB JPEG: rr.send_columns, one batch", mi["image_columns_us"],
-               mi["image_log_us"] / mi["image_columns_us"])
-        t2.add("4 points 2D: rr.log per row", mi["points_log_us"], 1.0)
-        t2.add("4 points 2D: rr.send_columns, one batch", mi["points_columns_us"],
-               mi["points_log_us"] / mi["points_columns_us"])
-        notes.append("the bridge buffers series, transforms, the covariance ellipsoid, the images and their 2D "
-                     "overlays (styles logged once, static) and sends them with rr.send_columns every 400 windows "
-                     "(when streaming to a viewer: series every 20 windows, images within 0.1 s)")
+        rt = _replay_tables(rep, args, label, best, duration_s, full_rrd, dec_rrd)
+        n, rec_s = rt["windows"], rt["recording_s"]
+        m = _sdk_table(rep, measure_series_logging, measure_image_logging)
         ic = _image_costs(make_source, cam)
-        t3 = rep.table(f"image path, CPU per logged window ({ic['windows']} windows)", ["step", "thread", "ms", "kB"])
-        t3.add("decay capture: a copy of the state (even windows, median)", "run loop",
-               ic["snapshot_ms"], "-")
-        t3.add("decay capture: its uint8 image at once (the bridge; odd windows, median)", "run loop",
-               ic["scaled_capture_ms"], "-")
-        t3.add("mask: dense mask built + 1-bit PNG (median)", "run loop + worker", ic["mask_dense_ms"], "-")
-        t3.add("mask: foreground box copied + same PNG (the bridge; median)", "run loop + worker",
-               ic["mask_box_ms"], "-")
-        t3.add("decay image: inferno colormap + JPEG q75 (decimated runs)", "image worker", ic["jpeg_ms"],
-               ic["jpeg_kb"])
-        t3.add("decay image: grey JPEG q75 (full rate)", "image worker", ic["grey_jpeg_ms"], ic["grey_jpeg_kb"])
-        t3.add("mask: 1-bit PNG", "image worker", ic["mask_ms"], ic["mask_kb"])
-        rd = _reader_rates(path) if (path := getattr(make_source, "path", None)) is not None else None
-        if rd is not None:
-            n_ev = rd["thread"]["events"]
-            t4 = rep.table(f"event reader alone: {path.suffix} file, {n_ev} events", ["reader", "wall s", "Mev/s wall",
-                                                                                     "Mev/s CPU"])
-            for k in ("thread", "no thread"):
-                t4.add(f"McapEventSource ({k})", rd[k]["wall_s"], n_ev / rd[k]["wall_s"] / 1e6,
-                       n_ev / rd[k]["cpu_s"] / 1e6)
-            t4.add("info(): every event counted (evperiscope info)", rd["info"]["wall_s"],
-                   n_ev / rd["info"]["wall_s"] / 1e6, n_ev / rd["info"]["cpu_s"] / 1e6)
-            t4.add("quick_info(): the MCAP summary (Runner, evperiscope run)", rd["quick_info"]["wall_s"], "-", "-")
-            rep.data["reader"] = {k: {**v, "mev_s_wall": n_ev / v["wall_s"] / 1e6,
-                                      "mev_s_cpu": n_ev / max(v["cpu_s"], 1e-9) / 1e6} for k, v in rd.items()}
-            notes.append("Runner.run() reads source.quick_info() before the first window (the MCAP summary and its "
-                         "first / last event chunks, no scan): the replay figures above include it, as "
-                         "`evperiscope run` does; the full info() scan is only `evperiscope info`'s")
+        _image_table(rep, ic)
+        if (path := getattr(make_source, "path", None)) is not None:
+            _reader_table(rep, path, _reader_rates(path))
         if args.map_frames > 0:
-            mp = _map_logging(int(args.map_frames), tmp)
-            a, b = mp["integration alone"], mp["+ map layer logging"]
-            t5 = rep.table(f"map logging: {args.map_frames} orchard depth frames 640x360 into 0.1 m voxels, "
-                           "changed 2 m tiles + UAV pose + half-size depth image every 5th frame",
-                           ["run", "frames/s wall", "frames/s CPU", "ms / frame", "tiles / frame", "rrd MB"])
-            t5.add("integration alone", a["fps_wall"], a["fps_cpu"], a["ms_wall"], "-", "-")
-            t5.add("+ map layer logging", b["fps_wall"], b["fps_cpu"], b["ms_wall"], b["tiles_per_frame"], b["rrd_mb"])
-            rep.data["map_logging"] = mp
-            rep.data["map_logging_ms_per_frame"] = b["ms_wall"] - a["ms_wall"]
+            _map_table(rep, int(args.map_frames), tmp)
         rep.data["image_costs"] = ic
         notes.append(f"full-rate run: {full_obs.viz_ms_total / n:.2f} ms / window of logging on the run loop's "
                      "thread (series buffering, text, waiting for the image worker, which builds, encodes and "
                      "logs the JPEG decay image, 1-bit PNG mask and 2D overlays)")
+        base_s, dec_s, rt_factor = rt["pipeline_s"], rt["decimated_s"], rt["decimated_x_realtime"]
         base_rt = rec_s / base_s if base_s > 0 else float("nan")
         if not rt_factor >= 2.0:
             import os
@@ -355,10 +271,110 @@ def run(args):
                          f"(load average {load:.1f} on {os.cpu_count()} cores), so no logging setting can reach 2x; "
                          f"logging at --image-every {args.image_every} adds "
                          f"{1e3 * (dec_s - base_s) / n:+.2f} ms / window to it")
-        rep.data.update({"pipeline_x_realtime": base_rt, "windows": n, "recording_s": rec_s, "pipeline_s": base_s, "full_rate_s": full_s,
-                         "decimated_s": dec_s, "image_every": args.image_every, "full_vs_pipeline": ratio,
-                         "decimated_x_realtime": rt_factor, "full_ok": bool(ratio <= 3.0),
+        rep.data.update({"pipeline_x_realtime": base_rt, "windows": n, "recording_s": rec_s, "pipeline_s": base_s,
+                         "full_rate_s": rt["full_rate_s"], "decimated_s": dec_s, "image_every": args.image_every,
+                         "full_vs_pipeline": rt["full_vs_pipeline"], "decimated_x_realtime": rt_factor,
+                         "full_ok": bool(rt["full_vs_pipeline"] <= 3.0),
                          "decimated_ok": bool(rt_factor >= 2.0), "source": label,
                          "series_log_us": m["log_us"], "series_columns_us": m["columns_us"],
                          "rrd_full_mb": full_rrd.stat().st_size / 1e6, "rrd_decimated_mb": dec_rrd.stat().st_size / 1e6})
     return rep
+
+
+def _replay_tables(rep, args, label: str, best: dict, duration_s: float, full_rrd: Path, dec_rrd: Path) -> dict:
+    """The wall and CPU tables of the three replays (best of the repeats); returns their figures."""
+    import os
+
+    (base_s, summ), (full_s, full_summ), (dec_s, dec_summ) = best["base"], best["full"], best["dec"]
+    n = max(summ["windows"], 1)
+    rec_s = duration_s if duration_s > 0 else n * 0.005
+    ratio = full_s / base_s if base_s > 0 else float("nan")
+    rt_factor = rec_s / dec_s if dec_s > 0 else float("nan")
+    t = rep.table(f"{label}: {n} windows of 5 ms ({summ['events'] / max(rec_s, 1e-9) / 1e6:.1f} Mev/s), "
+                  f"recording {rec_s:.2f} s",
+                  ["run", "wall s", "ms / window", "vs pipeline", "x real time", "rrd MB", "target", "ok"])
+    t.add("pipeline alone", base_s, 1e3 * base_s / n, 1.0, rec_s / base_s, "-", "-", "-")
+    t.add("+ Rerun, everything at full rate (grey decay JPEG)", full_s, 1e3 * full_s / n, ratio, rec_s / full_s,
+          full_rrd.stat().st_size / 1e6, "<= 3x pipeline", bool(ratio <= 3.0))
+    t.add(f"+ Rerun, --image-every {args.image_every} (inferno)", dec_s, 1e3 * dec_s / n, dec_s / base_s, rt_factor,
+          dec_rrd.stat().st_size / 1e6, ">= 2x real time", bool(rt_factor >= 2.0))
+    n_cpu = os.cpu_count() or 1
+    tc = rep.table(f"CPU time of the same runs ({n_cpu} cores): what an idle machine could reach",
+                   ["run", "CPU ms / window (all threads)", "run loop thread", "idle estimate x real time"])
+    idle = {}
+    for key, label_, sm in (("base", "pipeline alone", summ), ("full", "+ everything at full rate", full_summ),
+                            ("dec", f"+ --image-every {args.image_every}", dec_summ)):
+        bound = max(sm["loop_cpu_s"], sm["cpu_s"] / n_cpu)  # the run loop's thread, or every core busy
+        idle[key] = rec_s / bound if bound > 0 else float("nan")
+        tc.add(label_, 1e3 * sm["cpu_s"] / n, 1e3 * sm["loop_cpu_s"] / n, idle[key])
+    rep.notes.append("idle estimate: recording length / max(run-loop thread CPU, all-thread CPU / cores), an upper "
+                     "bound on an idle machine (it ignores the GIL and memory bandwidth); full rate vs pipeline by "
+                     f"the same estimate: {idle['base'] / idle['full']:.2f}x")
+    rep.data.update({"cpu_ms_per_window": {k: 1e3 * v[1]["cpu_s"] / n for k, v in best.items()},
+                     "loop_cpu_ms_per_window": {k: 1e3 * v[1]["loop_cpu_s"] / n for k, v in best.items()},
+                     "idle_estimate_x_realtime": idle})
+    return {"windows": n, "recording_s": rec_s, "pipeline_s": base_s, "full_rate_s": full_s, "decimated_s": dec_s,
+            "full_vs_pipeline": ratio, "decimated_x_realtime": rt_factor}
+
+
+def _sdk_table(rep, measure_series_logging, measure_image_logging) -> dict:
+    """What the Rerun SDK costs per row (series, a JPEG, 2D points): rr.log vs rr.send_columns."""
+    t2 = rep.table("Rerun SDK cost (this machine), per row", ["what", "us / row", "speed-up"])
+    m = measure_series_logging(2000)
+    t2.add("scalar series: rr.log per row (set_time + log)", m["log_us"], 1.0)
+    t2.add("scalar series: rr.send_columns, one batch", m["columns_us"], m["log_us"] / m["columns_us"])
+    mi = measure_image_logging(300)
+    t2.add("16 kB JPEG: rr.log per image", mi["image_log_us"], 1.0)
+    t2.add("16 kB JPEG: rr.send_columns, one batch", mi["image_columns_us"],
+           mi["image_log_us"] / mi["image_columns_us"])
+    t2.add("4 points 2D: rr.log per row", mi["points_log_us"], 1.0)
+    t2.add("4 points 2D: rr.send_columns, one batch", mi["points_columns_us"],
+           mi["points_log_us"] / mi["points_columns_us"])
+    rep.notes.append("the bridge buffers series, transforms, the covariance ellipsoid, the images and their 2D "
+                     "overlays (styles logged once, static) and sends them with rr.send_columns every 400 windows "
+                     "(when streaming to a viewer: series every 20 windows, images within 0.1 s)")
+    return m
+
+
+def _image_table(rep, ic: dict) -> None:
+    t3 = rep.table(f"image path, CPU per logged window ({ic['windows']} windows)", ["step", "thread", "ms", "kB"])
+    t3.add("decay capture: a copy of the state (even windows, median)", "run loop",
+           ic["snapshot_ms"], "-")
+    t3.add("decay capture: its uint8 image at once (the bridge; odd windows, median)", "run loop",
+           ic["scaled_capture_ms"], "-")
+    t3.add("mask: dense mask built + 1-bit PNG (median)", "run loop + worker", ic["mask_dense_ms"], "-")
+    t3.add("mask: foreground box copied + same PNG (the bridge; median)", "run loop + worker",
+           ic["mask_box_ms"], "-")
+    t3.add("decay image: inferno colormap + JPEG q75 (decimated runs)", "image worker", ic["jpeg_ms"],
+           ic["jpeg_kb"])
+    t3.add("decay image: grey JPEG q75 (full rate)", "image worker", ic["grey_jpeg_ms"], ic["grey_jpeg_kb"])
+    t3.add("mask: 1-bit PNG", "image worker", ic["mask_ms"], ic["mask_kb"])
+
+
+def _reader_table(rep, path: Path, rd: dict) -> None:
+    n_ev = rd["thread"]["events"]
+    t4 = rep.table(f"event reader alone: {path.suffix} file, {n_ev} events", ["reader", "wall s", "Mev/s wall",
+                                                                             "Mev/s CPU"])
+    for k in ("thread", "no thread"):
+        t4.add(f"McapEventSource ({k})", rd[k]["wall_s"], n_ev / rd[k]["wall_s"] / 1e6,
+               n_ev / rd[k]["cpu_s"] / 1e6)
+    t4.add("info(): every event counted (evperiscope info)", rd["info"]["wall_s"],
+           n_ev / rd["info"]["wall_s"] / 1e6, n_ev / rd["info"]["cpu_s"] / 1e6)
+    t4.add("quick_info(): the MCAP summary (Runner, evperiscope run)", rd["quick_info"]["wall_s"], "-", "-")
+    rep.data["reader"] = {k: {**v, "mev_s_wall": n_ev / v["wall_s"] / 1e6,
+                              "mev_s_cpu": n_ev / max(v["cpu_s"], 1e-9) / 1e6} for k, v in rd.items()}
+    rep.notes.append("Runner.run() reads source.quick_info() before the first window (the MCAP summary and its "
+                     "first / last event chunks, no scan): the replay figures above include it, as "
+                     "`evperiscope run` does; the full info() scan is only `evperiscope info`'s")
+
+
+def _map_table(rep, n_frames: int, tmp: Path) -> None:
+    mp = _map_logging(n_frames, tmp)
+    a, b = mp["integration alone"], mp["+ map layer logging"]
+    t5 = rep.table(f"map logging: {n_frames} orchard depth frames 640x360 into 0.1 m voxels, "
+                   "changed 2 m tiles + UAV pose + half-size depth image every 5th frame",
+                   ["run", "frames/s wall", "frames/s CPU", "ms / frame", "tiles / frame", "rrd MB"])
+    t5.add("integration alone", a["fps_wall"], a["fps_cpu"], a["ms_wall"], "-", "-")
+    t5.add("+ map layer logging", b["fps_wall"], b["fps_cpu"], b["ms_wall"], b["tiles_per_frame"], b["rrd_mb"])
+    rep.data["map_logging"] = mp
+    rep.data["map_logging_ms_per_frame"] = b["ms_wall"] - a["ms_wall"]

@@ -27,11 +27,10 @@ and NaN in any output (target none).
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 
-HELP = "Table 1 protocol: pose RMSE per altitude on simulated hovers vs the paper (and an unseen-sensor variant)"
+from ..observe import Observer
 
 PAPER = {  # facts.md: RMSE (std) of X, Y, Z (m), roll, pitch, yaw (deg)
     0.5: ((0.014, 0.006), (0.027, 0.007), (0.017, 0.005), (1.975, 0.915), (1.894, 1.137), (1.342, 0.103)),
@@ -41,30 +40,6 @@ PAPER = {  # facts.md: RMSE (std) of X, Y, Z (m), roll, pitch, yaw (deg)
     6.0: ((0.364, 0.084), (0.546, 0.051), (0.665, 0.055), (7.260, 6.914), (8.760, 6.537), (8.500, 0.868)),
 }
 AXES = ("X", "Y", "Z", "roll", "pitch", "yaw")
-
-
-def add_arguments(parser) -> None:
-    parser.add_argument("--duration", type=float, default=2.0,
-                        help="simulated seconds per altitude and seed (default 2; the paper's protocol: 60)")
-    parser.add_argument("--altitudes", type=float, nargs="+", default=[0.5, 1.0, 2.0, 4.0, 6.0],
-                        help="hover altitudes in m (each must have a hover-<h>m scenario)")
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0], help="simulator seeds (default 0)")
-    parser.add_argument("--settle", type=float, default=0.25,
-                        help="seconds after the first valid pose before errors count (default 0.25)")
-    parser.add_argument("--config", help="pipeline config (TOML or ROS 2 YAML); default: the defaults")
-    parser.add_argument("--unseen", action="store_true",
-                        help="other lens (pinhole, 5 coefficients), other frame and propellers, other yaw/wind/seeds")
-    parser.add_argument("--attitude", action="store_true",
-                        help="also run each altitude with the attitude input (the simulated UAV's VIO roll/pitch, "
-                             "with its latency and noise) and print those rows ('aided') beside the vision-only ones")
-    parser.add_argument("--robustness", action="store_true",
-                        help="instead of Table 1: intruder lock, reacquisition after a 1 s blackout, 180 deg "
-                             "acquisition errors, NaN (default and unseen setups)")
-    parser.add_argument("--acq-seeds", type=int, default=3,
-                        help="--robustness: takeoff-land acquisitions per setup (default 3)")
-    parser.add_argument("--pad-seeds", type=int, default=3,
-                        help="--robustness: take-offs from the docking pad over the camera per setup (seeds from "
-                             "1000; default 3)")
 
 
 def unseen_setup():
@@ -87,10 +62,8 @@ def run_hover(altitude_m: float, seed: int, duration_s: float, cfg, camera=None,
     ``attitude``: feed the pipeline the UAV's VIO attitude (the simulator's :class:`VioSensor`:
     its latency, rate and noise, never the truth) as the attitude input.
     """
-    from ..estimation.attitude import AttitudeSample
-    from ..events import Window
-    from ..geometry import pose_from_T, wrap_angle
     from ..pipeline import Pipeline
+    from ..runtime import RunLoop, SimulatorSource
     from ..sim.simulator import Simulator
 
     name = f"hover-{altitude_m:g}m"
@@ -99,44 +72,49 @@ def run_hover(altitude_m: float, seed: int, duration_s: float, cfg, camera=None,
     if geometry is not None:
         cfg = cfg.replace(geometry={k: getattr(geometry, k) for k in (
             "front_half_span_m", "rear_half_span_m", "longitudinal_offset_m", "prop_radius_m", "n_rotors")})
-    pl = Pipeline(cfg, sim.camera)
-    errs, totals, nan_seen = [], [], False
-    first = None
-    n_after = valid_after = 0
-    k = 0
-    t_sim = t_pipe = 0.0
-    att = None
-    n_att = 0
-    while True:
-        a = time.perf_counter()
-        out = sim.step()
-        if attitude and out.vio is not None:
-            att = AttitudeSample.from_rotation(out.vio["t_us"], out.vio["T_odom_body"][:3, :3])
-        b = time.perf_counter()
-        r = pl.step(Window(k, out.t0_us, out.t1_us, out.events), attitude=att)
-        n_att += int(r.attitude_used)
-        t_sim += b - a
-        t_pipe += time.perf_counter() - b
-        totals.append(r.timings_ms["total"])
+    source = SimulatorSource(sim, attitude=attitude)
+    errors = _HoverErrors(settle_s)
+    loop = RunLoop(Pipeline(cfg, sim.camera), [errors])
+    loop.run(source)
+    first = errors.first
+    return {"errors": np.array(errors.errs).reshape(-1, 6), "windows": loop.windows, "after_first": errors.n_after,
+            "valid_after_first": errors.valid_after, "first_pose_s": None if first is None else
+            (first - sim.t_start_us) * 1e-6, "median_ms": float(np.median(errors.totals)) if errors.totals
+            else math.nan, "nan": errors.nan_seen, "sim_s": source.sim_s, "pipeline_s": errors.pipeline_s,
+            "attitude_samples": errors.n_att}
+
+
+class _HoverErrors(Observer):
+    """The Table 1 measures of one hover, per window: pose errors from ``settle_s`` after the first valid pose."""
+
+    def __init__(self, settle_s: float) -> None:
+        self.settle_us = settle_s * 1e6
+        self.errs: list[np.ndarray] = []
+        self.totals: list[float] = []
+        self.nan_seen = False
+        self.first: int | None = None
+        self.n_after = self.valid_after = self.n_att = 0
+        self.pipeline_s = 0.0
+
+    def on_window(self, frame) -> None:
+        from ..geometry import pose_from_T, wrap_angle
+
+        r, t1_us = frame.result, frame.window.t1_us
+        self.n_att += int(r.attitude_used)
+        self.pipeline_s += frame.step_s
+        self.totals.append(r.timings_ms["total"])
         if r.pose_valid:
             if not np.all(np.isfinite(r.T_cam_body)):
-                nan_seen = True
-            if first is None:
-                first = out.t1_us
-        if first is not None:
-            n_after += 1
-            valid_after += int(r.pose_valid)
-            if r.pose_valid and out.t1_us - first >= settle_s * 1e6:
-                d = pose_from_T(r.T_cam_body) - pose_from_T(out.T_cam_body)
+                self.nan_seen = True
+            if self.first is None:
+                self.first = t1_us
+        if self.first is not None:
+            self.n_after += 1
+            self.valid_after += int(r.pose_valid)
+            if r.pose_valid and t1_us - self.first >= self.settle_us:
+                d = pose_from_T(r.T_cam_body) - pose_from_T(frame.truth_T_cam_body)
                 d[3:] = np.degrees(wrap_angle(d[3:]))
-                errs.append(d)
-        k += 1
-        if out.done:
-            break
-    return {"errors": np.array(errs).reshape(-1, 6), "windows": k, "after_first": n_after,
-            "valid_after_first": valid_after, "first_pose_s": None if first is None else
-            (first - sim.t_start_us) * 1e-6, "median_ms": float(np.median(totals)) if totals else math.nan,
-            "nan": nan_seen, "sim_s": t_sim, "pipeline_s": t_pipe, "attitude_samples": n_att}
+                self.errs.append(d)
 
 
 def _aggregate(results: list[dict]) -> dict:
@@ -176,8 +154,8 @@ def _pose_error(T_est: np.ndarray, T_true: np.ndarray) -> tuple[float, float]:
 def run_robustness_case(case: str, cfg, camera=None, geometry=None, overrides: dict | None = None, seed: int = 0,
                         duration_s: float | None = None) -> dict:
     """One robustness run (``intruder``, ``blackout`` or ``acquisition``) in memory; returns its measures."""
-    from ..events import Window
     from ..pipeline import Pipeline
+    from ..runtime import RunLoop, SimulatorSource
     from ..sim.simulator import Simulator
 
     scen = {"intruder": "intruder", "blackout": "blackout", "acquisition": "takeoff-land", "pad": "takeoff-land"}[case]
@@ -195,41 +173,49 @@ def run_robustness_case(case: str, cfg, camera=None, geometry=None, overrides: d
     if geometry is not None:
         cfg = cfg.replace(geometry={k: getattr(geometry, k) for k in (
             "front_half_span_m", "rear_half_span_m", "longitudinal_offset_m", "prop_radius_m", "n_rotors")})
-    pl = Pipeline(cfg, sim.camera)
-    win = sim.window_us
-    nan_seen = False
-    run_off = longest_off = 0
-    first = None  # (t_s, yaw error) of the first valid pose
-    flipped = valid = 0
-    t_back = None
     end_us = sim.t_start_us + int(round((sim.scenario.occlusion_start_s + sim.scenario.occlusion_duration_s) * 1e6))
-    k = 0
-    while True:
-        out = sim.step()
-        r = pl.step(Window(k, out.t0_us, out.t1_us, out.events))
-        k += 1
+    m = _RobustnessMeasures(case, sim.t_start_us, end_us)
+    loop = RunLoop(Pipeline(cfg, sim.camera), [m])
+    loop.run(SimulatorSource(sim, until_us=stop_us))
+    first = m.first
+    return {"case": case, "windows": loop.windows, "valid": m.valid, "nan": m.nan_seen,
+            "longest_off_s": m.longest_off * sim.window_us * 1e-6,
+            "first_pose_s": None if first is None else first[0],
+            "first_yaw_err_deg": None if first is None else first[1], "flipped_windows": m.flipped,
+            "reacquired_s": m.t_back}
+
+
+class _RobustnessMeasures(Observer):
+    """Per window of a robustness run: NaN, the stretch off the UAV, the first pose, the reacquisition."""
+
+    def __init__(self, case: str, t_start_us: int, end_us: int) -> None:
+        self.case = case
+        self.t_start_us = t_start_us
+        self.end_us = end_us  # the end of the blackout
+        self.nan_seen = False
+        self.run_off = self.longest_off = 0
+        self.first = None  # (t_s, yaw error) of the first valid pose
+        self.flipped = self.valid = 0
+        self.t_back = None
+
+    def on_window(self, frame) -> None:
+        r, t1_us = frame.result, frame.window.t1_us
         for a in (r.T_cam_body, r.state, r.cov, r.reprojected):
             if a is not None and not np.all(np.isfinite(a)):
-                nan_seen = True
+                self.nan_seen = True
         off = False
         if r.pose_valid and r.T_cam_body is not None and np.all(np.isfinite(r.T_cam_body)):
-            valid += 1
-            e_p, e_y = _pose_error(r.T_cam_body, out.T_cam_body)
+            self.valid += 1
+            e_p, e_y = _pose_error(r.T_cam_body, frame.truth_T_cam_body)
             off = e_p > LOCK_POS_M or e_y > LOCK_YAW_DEG
-            flipped += int(e_y > 90.0)
-            if first is None:
-                first = ((out.t1_us - sim.t_start_us) * 1e-6, e_y)
-            if case == "blackout" and t_back is None and out.t1_us >= end_us and e_p <= REACQ_POS_M \
+            self.flipped += int(e_y > 90.0)
+            if self.first is None:
+                self.first = ((t1_us - self.t_start_us) * 1e-6, e_y)
+            if self.case == "blackout" and self.t_back is None and t1_us >= self.end_us and e_p <= REACQ_POS_M \
                     and e_y <= REACQ_YAW_DEG and r.track_state == "tracking":
-                t_back = (out.t1_us - end_us) * 1e-6
-        run_off = run_off + 1 if off else 0
-        longest_off = max(longest_off, run_off)
-        if out.done or out.t1_us >= stop_us:
-            break
-    return {"case": case, "windows": k, "valid": valid, "nan": nan_seen, "longest_off_s": longest_off * win * 1e-6,
-            "first_pose_s": None if first is None else first[0],
-            "first_yaw_err_deg": None if first is None else first[1], "flipped_windows": flipped,
-            "reacquired_s": t_back}
+                self.t_back = (t1_us - self.end_us) * 1e-6
+        self.run_off = self.run_off + 1 if off else 0
+        self.longest_off = max(self.longest_off, self.run_off)
 
 
 def run_robustness(args, cfg):
