@@ -20,7 +20,6 @@ ROOT = Path(__file__).resolve().parents[1] / "evperiscope"
 KNOWN: dict[str, set[str]] = {
     "functions over the line limit": {
         "evperiscope/bench/io.py run",
-        "evperiscope/control/mission.py _step",
         "evperiscope/eval/mapping.py run_orchard",
         "evperiscope/io/ros2.py messages",
         "evperiscope/pipeline.py step",

@@ -232,52 +232,65 @@ class Mission:
         return None, beyond
 
     def _step(self, result, t_us: int, vs: VehicleState | None) -> VelocityCommand:
-        cfg = self.cfg
-        hover = VelocityCommand.hover_at(t_us)
+        """The command of the current state (before the pending actions and the limits)."""
         st = self.state
         if st == "idle":
-            if self.autostart:
-                self.start(t_us)
-                if vs is not None and not vs.landed and vs.mode in ("hold", "offboard"):
-                    self._pending.clear()  # PX4 refuses a takeoff in the air: skip it
-                    self._goto("acquiring", t_us, "already airborne")
-            return hover
+            return self._step_idle(t_us, vs)
         if st == "landed":
-            return hover
+            return VelocityCommand.hover_at(t_us)
         if st == "takeoff":
-            done = False
-            in_state_s = (t_us - self._t_state_us) * 1e-6
-            if vs is not None and vs.mode not in ("", "unknown"):
-                # PX4 switches to hold (loiter) once the takeoff altitude is reached
-                done = vs.mode in ("hold", "offboard") and not vs.landed and in_state_s >= 0.5
-            elif vs is not None and vs.altitude_m is not None and math.isfinite(vs.altitude_m):
-                done = vs.altitude_m >= 0.9 * cfg.takeoff_altitude_m
-            else:
-                pose = pose_from_result(result)
-                done = pose is not None and pose[0][2] >= 0.9 * cfg.takeoff_altitude_m - 0.35
-            if done:
-                self._goto("acquiring", t_us, "takeoff altitude reached")
-            elif t_us - self._t_state_us > self.takeoff_timeout_s * 1e6:
-                self._goto("acquiring", t_us, "takeoff timeout")
-            return hover
+            return self._step_takeoff(result, t_us, vs)
         if st == "acquiring":
-            pose, _ = self._pose_ok(result, t_us)
-            ok = pose is not None and getattr(result, "stable", False) and pose[0][2] > 0.1
-            if not ok:
-                self._acquired_since_us = None
-            elif self._acquired_since_us is None:
-                self._acquired_since_us = t_us
-            if ok and t_us - self._acquired_since_us >= self.acquire_confirm_s * 1e6:
-                self._goto("tracking", t_us, "track stable: control handed to the ground robot")
-                if not self._offboard_sent:
-                    self._pending.append(VehicleAction.OFFBOARD)
-                    self._offboard_sent = True
-                self.controller.reset()
-                return self.controller.update_pose(pose[0], pose[1], t_us, self._target, rates_from_result(result),
-                                                   feedforward_cam=self._ff)
-            return hover
+            return self._step_acquiring(result, t_us)
+        return self._step_closed(result, t_us)
 
-        # tracking / landing: closed loop
+    def _step_idle(self, t_us: int, vs: VehicleState | None) -> VelocityCommand:
+        if self.autostart:
+            self.start(t_us)
+            if vs is not None and not vs.landed and vs.mode in ("hold", "offboard"):
+                self._pending.clear()  # PX4 refuses a takeoff in the air: skip it
+                self._goto("acquiring", t_us, "already airborne")
+        return VelocityCommand.hover_at(t_us)
+
+    def _step_takeoff(self, result, t_us: int, vs: VehicleState | None) -> VelocityCommand:
+        cfg = self.cfg
+        done = False
+        in_state_s = (t_us - self._t_state_us) * 1e-6
+        if vs is not None and vs.mode not in ("", "unknown"):
+            # PX4 switches to hold (loiter) once the takeoff altitude is reached
+            done = vs.mode in ("hold", "offboard") and not vs.landed and in_state_s >= 0.5
+        elif vs is not None and vs.altitude_m is not None and math.isfinite(vs.altitude_m):
+            done = vs.altitude_m >= 0.9 * cfg.takeoff_altitude_m
+        else:
+            pose = pose_from_result(result)
+            done = pose is not None and pose[0][2] >= 0.9 * cfg.takeoff_altitude_m - 0.35
+        if done:
+            self._goto("acquiring", t_us, "takeoff altitude reached")
+        elif t_us - self._t_state_us > self.takeoff_timeout_s * 1e6:
+            self._goto("acquiring", t_us, "takeoff timeout")
+        return VelocityCommand.hover_at(t_us)
+
+    def _step_acquiring(self, result, t_us: int) -> VelocityCommand:
+        pose, _ = self._pose_ok(result, t_us)
+        ok = pose is not None and getattr(result, "stable", False) and pose[0][2] > 0.1
+        if not ok:
+            self._acquired_since_us = None
+        elif self._acquired_since_us is None:
+            self._acquired_since_us = t_us
+        if ok and t_us - self._acquired_since_us >= self.acquire_confirm_s * 1e6:
+            self._goto("tracking", t_us, "track stable: control handed to the ground robot")
+            if not self._offboard_sent:
+                self._pending.append(VehicleAction.OFFBOARD)
+                self._offboard_sent = True
+            self.controller.reset()
+            return self.controller.update_pose(pose[0], pose[1], t_us, self._target, rates_from_result(result),
+                                               feedforward_cam=self._ff)
+        return VelocityCommand.hover_at(t_us)
+
+    def _step_closed(self, result, t_us: int) -> VelocityCommand:
+        """Tracking and landing: the closed loop on the pose, with the loss failsafe and the divergence abort."""
+        cfg = self.cfg
+        hover = VelocityCommand.hover_at(t_us)
         pose, beyond = self._pose_ok(result, t_us)
         if pose is None:
             if beyond:
@@ -288,25 +301,25 @@ class Mission:
             self._goto("acquiring", t_us, "divergence abort: moving away from the target under full command "
                                           "(yaw estimate wrong?): hover, re-acquire")
             return hover
-
-        if st == "tracking":
+        if self.state == "tracking":
             if self.land_after_s is not None and self._tracking_since_us is not None \
                     and t_us - self._tracking_since_us >= self.land_after_s * 1e6 \
                     and self._landing_attempts < self.max_landing_attempts:
                 self._land_requested = True
-            if self._land_requested:
-                self._goto("landing", t_us, "landing requested")
-                st = "landing"
-            else:
+            if not self._land_requested:
                 return self.controller.update_pose(pose[0], pose[1], t_us, self._target, rates_from_result(result),
                                                    feedforward_cam=self._ff)
+            self._goto("landing", t_us, "landing requested")
+        return self._step_landing(result, pose, t_us)
 
-        # landing
+    def _step_landing(self, result, pose, t_us: int) -> VelocityCommand:
+        """The descent: the target lowered over time, PX4's land once held within tolerance at the bottom."""
+        cfg = self.cfg
         dt_s = (t_us - self._t_state_us) * 1e-6
         if dt_s > cfg.landing_timeout_s:
             self._goto("tracking", t_us, f"landing abort: timeout {cfg.landing_timeout_s:g} s")
             self.controller.reset()
-            return hover
+            return VelocityCommand.hover_at(t_us)
         z_t = max(cfg.landing_altitude_m, self._land_z0 - cfg.landing_descent_mps * dt_s)
         tracking_t = Target.from_config(cfg)
         self._target = Target(tracking_t.x_m, tracking_t.y_m, z_t, tracking_t.yaw_rad)
