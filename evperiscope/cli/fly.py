@@ -50,8 +50,8 @@ def register(sub) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from ..config import load_config
-    from ..runtime.closed_loop import fly
     from ..errors import InputError
+    from ..runtime.closed_loop import fly
 
     if not args.duration > 0:
         raise InputError(f"--duration must be positive, got {args.duration}")

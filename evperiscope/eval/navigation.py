@@ -374,8 +374,8 @@ def run_closed_loop(seed: int = 0, duration_s: float = 75.0, relpose: str = "est
     """
     import time
 
-    from ..runtime.closed_loop import fly
     from ..runtime import RunControl
+    from ..runtime.closed_loop import fly
 
     world = World.scene("foliage", seed=seed)
     observers, feed = [], None

@@ -220,9 +220,9 @@ def run_loop_closed(seed: int = 0, speed_mps: float = 0.35, duration_s: float = 
     import dataclasses
 
     from ..config import Config
-    from ..runtime.closed_loop import fly
     from ..control.controller import with_gains
     from ..runtime import RunControl
+    from ..runtime.closed_loop import fly
 
     world = World.scene("foliage")
     control = RunControl()
