@@ -5,6 +5,7 @@
 - :mod:`.sources`: recording, open-loop simulator and ready windows as loop sources;
 - :mod:`.runner`: :class:`Runner`, a recording or live stream (``evperiscope run``);
 - :mod:`.closed_loop`: :func:`fly`, simulator + mission + vehicle link (``evperiscope fly``);
+- :mod:`.exporters`: the TUM trajectory and centroid CSV observers of ``evperiscope run``;
 - :mod:`.warmup`: :func:`warm_up`, the compiled kernels loaded before a real-time run;
 - :mod:`.remote`: :class:`RunControl`, the thread-safe remote of a run;
 - :mod:`.truth`: ground truth beside a recording.
