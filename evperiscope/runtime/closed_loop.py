@@ -233,6 +233,7 @@ class SimulatedVehicle:
         self.end_t0_us = int(sim.t_us)
         self.att_src = _AttitudeSource(self.link, self.vehicle) if attitude else None
         self.ugv_velocity = None  # the UGV driver's (v, omega) for the next window, or None
+        self.land_commanded = False  # the mission has commanded PX4's land mode (set by the controller)
         self.out = None
         self.z_ground = 0.0
 
@@ -292,9 +293,6 @@ class SimulatedVehicle:
             self.sim_clock[0] = int(out.t1_us)  # before the ATTITUDE goes out: arrival >= its stamp
             vehicle.update_state(float(p[2]) - self.z_ground, landed_now, p, v, str(getattr(out, "mode", "")),
                                  **self.att_src.state_kwargs(out, quad))
-
-    land_commanded = False
-    """The mission has commanded PX4's land mode (set by the controller)."""
 
     def close(self) -> None:
         try:
