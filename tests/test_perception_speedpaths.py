@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 import pytest
 
-from evperiscope.bench.pipeline import PropellerEvents, hover_windows
+from evperiscope.sim.synthetic import PropellerEvents, hover_windows
 from evperiscope.events import EVENT_DTYPE, Window
 from evperiscope.geometry import T_from_pose
 from evperiscope.perception import fastdecay
@@ -251,7 +251,7 @@ def test_bench_pipeline_reports_target_ratio_and_meets_columns(inline):
     "meets" columns and the ratio; stored windows (default) or generated just before timing (--inline)."""
     import argparse
 
-    from evperiscope.bench import pipeline as bp
+    from evperiscope.cli import bench_pipeline as bp
 
     ap = argparse.ArgumentParser()
     bp.add_arguments(ap)

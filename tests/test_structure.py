@@ -20,11 +20,6 @@ ROOT = Path(__file__).resolve().parents[1] / "evperiscope"
 KNOWN: dict[str, set[str]] = {
     "functions over the line limit": {
         "evperiscope/bench/io.py run",
-        "evperiscope/bench/pipeline.py run",
-        "evperiscope/bench/viz.py run",
-        "evperiscope/cli/run.py main",
-        "evperiscope/control/closed_loop.py fly",
-        "evperiscope/control/mission.py _step",
         "evperiscope/io/ros2.py messages",
     },
     "import circles": {
@@ -32,15 +27,8 @@ KNOWN: dict[str, set[str]] = {
     },
     "layer violations": {
         "evperiscope.bench.io declares command-line arguments (argparse only in cli/)",
-        "evperiscope.bench.pipeline declares command-line arguments (argparse only in cli/)",
-        "evperiscope.bench.viz declares command-line arguments (argparse only in cli/)",
-        "evperiscope.control.closed_loop imports evperiscope.runtime (control -> runtime)",
-        "evperiscope.control.closed_loop imports evperiscope.sim.dynamics (control -> sim)",
-        "evperiscope.control.closed_loop imports evperiscope.sim.simulator (control -> sim)",
         "evperiscope.estimation.attitude imports evperiscope.io.ros1 (estimation -> io)",
         "evperiscope.estimation.attitude imports evperiscope.io.ros2 (estimation -> io)",
-        "evperiscope.eval.pose declares command-line arguments (argparse only in cli/)",
-        "evperiscope.runtime imports evperiscope.bench.pipeline (runtime -> bench)",
     },
     "modules over the line limit": {
         "evperiscope/io/codecs.py",

@@ -1,6 +1,6 @@
 """``evperiscope bench pipeline``: per-stage timings at 0.2-100 Mev/s, beside the paper's straightforward baseline.
 
-The event streams are synthetic and seeded (:class:`PropellerEvents`: blade
+The event streams are synthetic and seeded (:class:`~evperiscope.sim.synthetic.PropellerEvents`: blade
 points of four spinning two-blade propellers projected through the real
 DVXplorer fisheye, plus uniform background noise), so the benchmark needs no
 file. numba kernels are compiled (cached) and warmed up before timing.
@@ -16,93 +16,9 @@ from numba import njit
 
 from ..camera import CameraModel, default_camera
 from ..events import EVENT_DTYPE, Window
-from ..geometry import QuadGeometry, T_from_pose, transform_points
+from ..observe import Observer
 from ..perception.fastdecay import SECTIONS, cycles_per_second
-
-HELP = "per-stage pipeline timings at 0.2, 1, 5, 20, 100 Mev/s and the speed-up over the paper's baseline"
-
-
-class PropellerEvents:
-    """Seeded synthetic propeller events (raw distorted pixels), a stand-in for the simulator."""
-
-    def __init__(self, camera: CameraModel | None = None, geometry: QuadGeometry | None = None,
-                 rate_ev_s: float = 1e6, noise_frac: float = 0.1, rpm: float = 6000.0, seed: int = 0) -> None:
-        self.camera = camera if camera is not None else default_camera()
-        self.geometry = geometry if geometry is not None else QuadGeometry()
-        self.rate = float(rate_ev_s)
-        self.noise_frac = float(noise_frac)
-        self.rng = np.random.default_rng(seed)
-        # each rotor at its own speed (no stroboscopic lock with the 5 ms windows)
-        self.omega = rpm * 2 * np.pi / 60.0 * self.rng.uniform(0.85, 1.2, self.geometry.n_rotors)
-        self.phase = self.rng.uniform(0, 2 * np.pi, self.geometry.n_rotors)
-
-    def events(self, t0_us: int, t1_us: int, T_cam_body: np.ndarray | None, occluded=()) -> np.ndarray:
-        rng = self.rng
-        dt = (t1_us - t0_us) * 1e-6
-        n = int(rng.poisson(self.rate * dt))
-        n_sig = int(round(n * (1 - self.noise_frac))) if T_cam_body is not None else 0
-        n_noise = n - n_sig
-        cam = self.camera
-        g = self.geometry
-        B = g.rotor_positions_body
-        out_x, out_y, out_t = [], [], []
-        if n_sig:
-            t = rng.integers(t0_us, t1_us, n_sig)
-            i = rng.integers(0, g.n_rotors, n_sig)
-            keep = ~np.isin(i, np.asarray(occluded, dtype=int))
-            t, i = t[keep], i[keep]
-            ts = (t - t0_us) * 1e-6 + t0_us * 1e-6 % 1.0
-            blade = rng.integers(0, 2, t.shape[0])
-            th = g.spin_directions[i] * self.omega[i] * ts + self.phase[i] + np.pi * blade
-            r = g.prop_radius_m * np.sqrt(rng.uniform(0.05, 1.0, t.shape[0]))
-            pb = B[i] + np.stack([r * np.cos(th), r * np.sin(th), np.zeros_like(r)], axis=1)
-            uv = cam.project(transform_points(T_cam_body, pb))
-            uv = np.rint(uv + rng.normal(0, 0.3, uv.shape))
-            ok = np.all(np.isfinite(uv), axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & \
-                (uv[:, 1] >= 0) & (uv[:, 1] < cam.height)
-            out_x.append(uv[ok, 0])
-            out_y.append(uv[ok, 1])
-            out_t.append(t[ok])
-        if n_noise:
-            out_x.append(rng.integers(0, cam.width, n_noise))
-            out_y.append(rng.integers(0, cam.height, n_noise))
-            out_t.append(rng.integers(t0_us, t1_us, n_noise))
-        if not out_t:
-            return np.zeros(0, dtype=EVENT_DTYPE)
-        t = np.concatenate(out_t)
-        o = np.argsort(t, kind="stable")
-        ev = np.empty(t.shape[0], dtype=EVENT_DTYPE)
-        ev["x"] = np.concatenate(out_x)[o]
-        ev["y"] = np.concatenate(out_y)[o]
-        ev["t"] = t[o]
-        ev["p"] = rng.integers(0, 2, t.shape[0])
-        return ev
-
-
-def hover_windows(n_windows: int, z_m: float = 1.5, yaw: float = 0.3, rate_ev_s: float | None = 1e6,
-                  seed: int = 0, camera: CameraModel | None = None, geometry: QuadGeometry | None = None,
-                  window_us: int = 5000, t0_us: int = 1_700_000_000_000_000, motion: bool = True,
-                  noise_frac: float = 0.1, density_ev_px_s: float = 300.0):
-    """Yield ``(Window, T_cam_body truth)`` of a slowly moving synthetic hover.
-
-    ``rate_ev_s=None`` scales the rate with the discs' image area (``density_ev_px_s``
-    events per disc pixel per second), as a real sensor does.
-    """
-    if rate_ev_s is None:
-        cam = camera if camera is not None else default_camera()
-        g = geometry if geometry is not None else QuadGeometry()
-        r_px = g.prop_radius_m * cam.K_rect[0, 0] / z_m
-        rate_ev_s = density_ev_px_s * g.n_rotors * np.pi * r_px ** 2 / (1 - noise_frac)
-    gen = PropellerEvents(camera, geometry, rate_ev_s, noise_frac=noise_frac, seed=seed)
-    for k in range(n_windows):
-        a, b = t0_us + k * window_us, t0_us + (k + 1) * window_us
-        ts = (k + 1) * window_us * 1e-6
-        if motion:
-            T = T_from_pose(0.10 * np.sin(0.7 * ts), 0.08 * np.cos(0.5 * ts), z_m + 0.05 * np.sin(0.3 * ts),
-                            0.03 * np.sin(1.1 * ts), 0.02 * np.cos(0.9 * ts), yaw + 0.2 * np.sin(0.2 * ts))
-        else:
-            T = T_from_pose(0.0, 0.0, z_m, 0.0, 0.0, yaw)
-        yield Window(k, a, b, gen.events(a, b, T)), T
+from ..sim.synthetic import hover_windows
 
 
 # ---------------------------------------------------------------- the paper, straightforwardly
@@ -280,20 +196,6 @@ class _CpuTimed:
         return self.state.section_cycles.copy()
 
 
-def add_arguments(parser) -> None:
-    parser.add_argument("--windows", type=int, default=150,
-                        help="timed windows per rate (default 150; fewer at 100 Mev/s: a third)")
-    parser.add_argument("--rates", type=float, nargs="+", default=[0.2, 1, 5, 20, 100],
-                        help="event rates in Mev/s (default 0.2 1 5 20 100)")
-    parser.add_argument("--altitude", type=float, default=1.5, help="hover altitude of the synthetic UAV (m)")
-    parser.add_argument("--no-baseline", action="store_true", help="skip the straightforward baseline")
-    parser.add_argument("--inline", action="store_true",
-                        help="generate each window just before it is timed (the generator's numpy work then "
-                             "evicts the pipeline's state from the caches between windows, like a reader "
-                             "decoding on the same core); default: each rate's timed windows are generated "
-                             "first and stepped in turns of %d windows by ours and the baseline" % BLOCK)
-
-
 NOISE_FRACTION = 0.05
 NOISE_CAP_EV_S = 5e5
 """Background noise of the synthetic streams: 5 % of the rate, at most 0.5 Mev/s (a sensor's own noise
@@ -309,6 +211,31 @@ BLOCK = 10
 """Stored windows are stepped in blocks of this many, ours then the baseline."""
 
 
+class _OursTimes(Observer):
+    """Our pipeline's stage times per window after the ``warm`` first ones (wall, the decay's and the
+    step's thread CPU time, the decay kernel's sections), valid poses and events."""
+
+    def __init__(self, timed: _CpuTimed, warm: int) -> None:
+        self.timed = timed
+        self.warm = warm
+        self.ours: dict[str, list[float]] = {k: [] for k in STAGES}
+        self.sections: list[np.ndarray] = []
+        self.valid = 0
+        self.n_ev = 0
+
+    def on_window(self, frame) -> None:
+        w, r = frame.window, frame.result
+        if w.index < self.warm:
+            return
+        self.valid += int(r.pose_valid)
+        self.n_ev += len(w)
+        for k in WALL:
+            self.ours[k].append(r.timings_ms[k])
+        self.ours["decay cpu"].append(self.timed.last_ms)
+        self.ours["cpu"].append(frame.step_cpu_s * 1e3)
+        self.sections.append(self.timed.sections())
+
+
 def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, warm: int = 40,
                inline: bool = False):
     """Ours and the baseline on the same seeded stream.
@@ -320,31 +247,16 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
     stream, then the baseline over the regenerated stream).
     """
     from ..pipeline import Pipeline
+    from ..runtime import RunLoop, WindowSource
 
     pl = Pipeline()
     timed = _CpuTimed(pl.decay_state)
     pl.decay_state.window = timed  # instance attribute: only this pipeline's decay calls are timed
-    ours: dict[str, list[float]] = {k: [] for k in STAGES}
+    acc = _OursTimes(timed, warm)
+    loop = RunLoop(pl, [acc])
     theirs: dict[str, list[float]] = {k: [] for k in STAGES}
     floor: list[float] = []
-    sections: list[np.ndarray] = []
-    valid = 0
-    n_ev = 0
     base = BaselinePipeline() if baseline else None
-
-    def step_ours(w):
-        nonlocal valid, n_ev
-        c0 = time.thread_time()
-        r = pl.step(w)
-        c1 = time.thread_time()
-        if w.index >= warm:
-            valid += int(r.pose_valid)
-            n_ev += len(w)
-            for k in WALL:
-                ours[k].append(r.timings_ms[k])
-            ours["decay cpu"].append(timed.last_ms)
-            ours["cpu"].append((c1 - c0) * 1e3)
-            sections.append(timed.sections())
 
     def step_base(w):
         c0 = time.thread_time()
@@ -357,8 +269,7 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
             theirs["cpu"].append((c1 - c0) * 1e3)
 
     if inline:
-        for w, _T in _windows(rate_mev, warm + n_timed, altitude):
-            step_ours(w)
+        loop.run(WindowSource(w for w, _T in _windows(rate_mev, warm + n_timed, altitude)))
         if base is not None:
             for w, _T in _windows(rate_mev, warm + n_timed, altitude):
                 step_base(w)
@@ -366,7 +277,7 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
         stored = []
         for w, _T in _windows(rate_mev, warm + n_timed, altitude):
             if w.index < warm:
-                step_ours(w)
+                loop.run(WindowSource([w]))
                 if base is not None:
                     step_base(w)
             else:
@@ -374,14 +285,62 @@ def _time_rate(rate_mev: float, n_timed: int, altitude: float, baseline: bool, w
         for b0 in range(0, len(stored), BLOCK):
             # blocks of consecutive windows, each implementation in turn (both see the same load drift;
             # within a block each keeps its own state in cache, as when it runs alone)
-            for w in stored[b0:b0 + BLOCK]:
-                step_ours(w)
+            loop.run(WindowSource(stored[b0:b0 + BLOCK]))
             if base is not None:
                 for w in stored[b0:b0 + BLOCK]:
                     step_base(w)
         # the memory floor last, over the same windows in the same order (by then back in main memory)
         floor = read_floor_ms(stored)
+    ours, valid, n_ev, sections = acc.ours, acc.valid, acc.n_ev, acc.sections
     return ours, theirs, valid, n_ev / max(n_timed, 1), floor, np.array(sections).reshape(-1, len(SECTIONS))
+
+
+def _rate_rows(rate: float, n: int, args, hz: float, targets: dict, tables) -> dict:
+    """Time one rate (``n`` windows) and add its rows to the stage, per-event, section and ratio tables."""
+    tab, per_ev, sec, ratio = tables
+    ours, theirs, valid, ev_per_win, floor, cyc = _time_rate(rate, n, args.altitude, not args.no_baseline,
+                                                                inline=args.inline)
+
+    def fmt(d):
+        return [f"{np.median(d[k]):.3f} / {np.percentile(d[k], 95):.3f}" for k in STAGES]
+
+    tab.add(f"{rate:g}", "ours", *fmt(ours), round(100.0 * valid / n, 1))
+    dc = float(np.median(ours["decay cpu"]))
+    per_ev.add(f"{rate:g}", int(round(ev_per_win)), round(dc, 4), round(dc * 1e6 / max(ev_per_win, 1), 1),
+               round(float(np.median(np.subtract(ours["cpu"], ours["decay cpu"]))), 4))
+    sec_ms = np.median(cyc, axis=0) / hz * 1e3 if cyc.shape[0] else np.full(len(SECTIONS), np.nan)
+    sec.add(f"{rate:g}", *[round(float(v), 4) for v in sec_ms], round(float(np.median(floor)), 4) if floor else "-")
+    entry = {"ours": {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
+                      for k, v in ours.items()}, "windows": n, "events_per_window": ev_per_win,
+             "read_events_ms": float(np.median(floor)) if floor else None,
+             "decay_sections_ms": {k: float(v) for k, v in zip(SECTIONS, sec_ms)}}
+    mo = float(np.median(ours["total"]))
+    co = float(np.median(ours["cpu"]))
+    mb = cb = math.nan
+    if theirs["total"]:
+        tab.add(f"{rate:g}", "baseline", *fmt(theirs), "")
+        entry["baseline"] = {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
+                             for k, v in theirs.items()}
+        mb = float(np.median(theirs["total"]))
+        cb = float(np.median(theirs["cpu"]))
+    tgt = targets.get(float(rate))
+    meets = meets_cpu = tstr = ""
+    if tgt is not None:
+        pick = (lambda v: float(np.median(v))) if tgt[0] == "median" else (lambda v: float(np.percentile(v, 95)))
+        meets = "yes" if pick(ours["total"]) <= tgt[1] else "NO"
+        meets_cpu = "yes" if pick(ours["cpu"]) <= tgt[1] else "NO"
+        tstr = f"{tgt[0]} <= {tgt[1]:g}"
+    r = mb / mo if mo > 0 and math.isfinite(mb) else math.nan
+    rc = cb / co if co > 0 and math.isfinite(cb) else math.nan
+
+    def num(v, d):
+        return round(v, d) if math.isfinite(v) else "-"
+
+    ratio.add(f"{rate:g}", num(mo, 4), num(mb, 3), num(r, 1), num(co, 4), num(cb, 3), num(rc, 1), tstr, meets,
+              meets_cpu)
+    entry["cpu_ratio"] = rc
+    entry["ratio"] = r
+    return entry
 
 
 def run(args):
@@ -408,49 +367,7 @@ def run(args):
     data = {"random_read_ns": {"dependent": dep, "independent": ind}}
     for rate in args.rates:
         n = max(20, args.windows // 3) if rate >= 50 else args.windows
-        ours, theirs, valid, ev_per_win, floor, cyc = _time_rate(rate, n, args.altitude, not args.no_baseline,
-                                                                    inline=args.inline)
-
-        def fmt(d):
-            return [f"{np.median(d[k]):.3f} / {np.percentile(d[k], 95):.3f}" for k in STAGES]
-
-        tab.add(f"{rate:g}", "ours", *fmt(ours), round(100.0 * valid / n, 1))
-        dc = float(np.median(ours["decay cpu"]))
-        per_ev.add(f"{rate:g}", int(round(ev_per_win)), round(dc, 4), round(dc * 1e6 / max(ev_per_win, 1), 1),
-                   round(float(np.median(np.subtract(ours["cpu"], ours["decay cpu"]))), 4))
-        sec_ms = np.median(cyc, axis=0) / hz * 1e3 if cyc.shape[0] else np.full(len(SECTIONS), np.nan)
-        sec.add(f"{rate:g}", *[round(float(v), 4) for v in sec_ms], round(float(np.median(floor)), 4) if floor else "-")
-        entry = {"ours": {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
-                          for k, v in ours.items()}, "windows": n, "events_per_window": ev_per_win,
-                 "read_events_ms": float(np.median(floor)) if floor else None,
-                 "decay_sections_ms": {k: float(v) for k, v in zip(SECTIONS, sec_ms)}}
-        mo = float(np.median(ours["total"]))
-        co = float(np.median(ours["cpu"]))
-        mb = cb = math.nan
-        if theirs["total"]:
-            tab.add(f"{rate:g}", "baseline", *fmt(theirs), "")
-            entry["baseline"] = {k: {"median_ms": float(np.median(v)), "p95_ms": float(np.percentile(v, 95))}
-                                 for k, v in theirs.items()}
-            mb = float(np.median(theirs["total"]))
-            cb = float(np.median(theirs["cpu"]))
-        tgt = targets.get(float(rate))
-        meets = meets_cpu = tstr = ""
-        if tgt is not None:
-            pick = (lambda v: float(np.median(v))) if tgt[0] == "median" else (lambda v: float(np.percentile(v, 95)))
-            meets = "yes" if pick(ours["total"]) <= tgt[1] else "NO"
-            meets_cpu = "yes" if pick(ours["cpu"]) <= tgt[1] else "NO"
-            tstr = f"{tgt[0]} <= {tgt[1]:g}"
-        r = mb / mo if mo > 0 and math.isfinite(mb) else math.nan
-        rc = cb / co if co > 0 and math.isfinite(cb) else math.nan
-
-        def num(v, d):
-            return round(v, d) if math.isfinite(v) else "-"
-
-        ratio.add(f"{rate:g}", num(mo, 4), num(mb, 3), num(r, 1), num(co, 4), num(cb, 3), num(rc, 1), tstr, meets,
-                  meets_cpu)
-        entry["cpu_ratio"] = rc
-        entry["ratio"] = r
-        data[f"{rate:g}"] = entry
+        data[f"{rate:g}"] = _rate_rows(rate, n, args, hz, targets, (tab, per_ev, sec, ratio))
     rep.data = data
     inline = args.inline
     rep.notes.append("synthetic hover at %.1f m: 4 two-blade propellers (own speeds) plus uniform noise "

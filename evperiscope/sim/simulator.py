@@ -32,7 +32,6 @@ from ..errors import InputError
 from ..events import empty_events
 from ..geometry import QuadGeometry, invert_T, make_T, rot_z
 from ..messages import VelocityCommand
-from ..rig import T_ugv_cam  # noqa: F401  (re-export: control imports it from here)
 from ..rig import T_UGV_EVCAM as _T_UGV_CAM
 from .propellers import PropellerParams, Rotor, disc_bboxes, disc_rim_points, rotor_overrides
 from .recording import record
