@@ -6,6 +6,25 @@ import argparse
 import dataclasses
 import json
 
+MISSION = """\
+the mission (control.mission.Mission), one command per 5 ms window:
+  idle -> takeoff    ARM and TAKEOFF: the autopilot climbs to control.takeoff_altitude_m by itself
+  -> acquiring       hover until the track has been stable for 0.25 s
+  -> tracking        OFFBOARD, then the PID's velocity setpoints toward control.target_*_m
+  -> landing         (--land-after) the target is lowered to control.landing_altitude_m; after holding
+                     within tolerance for control.landing_hold_s, LAND; past control.landing_timeout_s,
+                     hover and go back to tracking
+  -> landed
+  The first window without a valid pose commands a hover; after control.pose_loss_grace_s the mission
+  falls back to acquiring. A command is never NaN and stays within the velocity limits.
+command links:
+  default            the simulated vehicle, in process
+  --mavlink          a simulated PX4-like vehicle over MAVLink on loopback UDP: SET_POSITION_TARGET_LOCAL_NED
+                     in MAV_FRAME_BODY_NED, repeated at 50 Hz by the link's own thread; OFFBOARD only after
+                     1 s of streaming; ARM, TAKEOFF and LAND resent until acknowledged
+  --log-mcap FILE    every command as geometry_msgs/TwistStamped on /cmd/velocity (FLU body frame)
+"""
+
 
 def register(sub) -> None:
     p = sub.add_parser(
@@ -13,7 +32,8 @@ def register(sub) -> None:
         description="Run the simulator, the pipeline and the PID controller in closed loop at 200 Hz of "
                     "simulated time (faster than real time unless --realtime). The mission takes off, "
                     "acquires the track, hands control to the ground robot, and lands when --land-after "
-                    "is given.")
+                    "is given.",
+        epilog=MISSION, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenario", metavar="SCENARIO", help="scenario name (evperiscope simulate --list)")
     p.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated seconds (default 60)")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="simulator seed (default 0)")

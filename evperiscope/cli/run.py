@@ -2,15 +2,37 @@
 
 from __future__ import annotations
 
+import argparse
 import sys
 from pathlib import Path
 
 HELP = "track the propellers of a recording and estimate T_cam_body (exports TUM / CSV, optional viewers)"
 
+DETAILS = """\
+sources:
+  a recording        .mcap, .db3 or a ROS 2 bag folder, .bag (ROS 1), .h5, .aedat4, .raw
+  dv://HOST:PORT     a DV Network TCP server output (dv://7777 = 127.0.0.1:7777; not encrypted: tunnel it)
+  camera[:SERIAL]    an iniVation camera on USB
+  A live source has no camera info (give --calib) and no time range (--start / --end do not apply);
+  Ctrl-C ends it and the exports are still written.
+calibration:
+  --calib, else the recording's sensor_msgs/CameraInfo, else the built-in DVXplorer Micro fisheye;
+  the first line printed says which.
+exports:
+  --export-tum        one line per window with a valid pose: t x y z qx qy qz qw (T_cam_body; t in s on
+                      the recording's clock, position in m, camera frame: OpenCV, looking up)
+  --export-centroids  one line per window: t_s (the window's end), then u0,v0 .. u3,v3 of the propellers
+                      FL FR RR RL once ordered, the detected centroids before (rectified pixels; nan where
+                      one is missing)
+ground truth: a /ground_truth/T_cam_body topic (PoseStamped or Odometry) is shown in the viewers.
+"""
+
 
 def register(sub) -> None:
-    p = sub.add_parser("run", help=HELP, description=HELP)
-    p.add_argument("source", help="recording (.mcap, .db3 or bag folder, .bag (ROS 1), .h5, .aedat4, .raw)")
+    p = sub.add_parser("run", help=HELP, description=HELP, epilog=DETAILS,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("source", help="recording (.mcap, .db3 or bag folder, .bag (ROS 1), .h5, .aedat4, .raw), "
+                                  "dv://HOST:PORT or camera[:SERIAL] (see below)")
     p.add_argument("--calib", help="calibration file (OpenCV XML/YAML or ROS camera_info YAML); "
                                    "default: the recording's camera_info, else the DVXplorer Micro default")
     p.add_argument("--config", help="TOML config or the original ROS 2 parameter YAML")
