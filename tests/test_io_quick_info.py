@@ -82,11 +82,11 @@ def test_quick_info_reads_only_two_chunks(tmp_path, monkeypatch):
     with open(p, "rb") as fh:
         n_chunks = len(make_reader(fh).get_summary().chunk_indexes)
     assert n_chunks > 50
-    from evperiscope.io import ros2
+    from evperiscope.io.ros2 import mcap_file
 
     calls = []
-    real = ros2._chunk_messages
-    monkeypatch.setattr(ros2, "_chunk_messages", lambda *a, **k: calls.append(1) or real(*a, **k))
+    real = mcap_file._chunk_messages
+    monkeypatch.setattr(mcap_file, "_chunk_messages", lambda *a, **k: calls.append(1) or real(*a, **k))
     with open_source(p) as src:
         calls.clear()  # open() reads the first event message
         q = src.quick_info()
@@ -122,7 +122,7 @@ def test_unindexed_mcap_falls_back_to_the_scan(tmp_path):
         w = Writer(fh, index_types=IndexType.NONE, use_statistics=False, use_summary_offsets=False,
                    repeat_channels=False, repeat_schemas=False)
         w.start("ros2", "test")
-        from evperiscope.io.ros2_msgs import schema_text
+        from evperiscope.io.ros2.messages import schema_text
 
         sid = w.register_schema("dv_ros2_msgs/msg/EventArray", "ros2msg",
                                 schema_text("dv_ros2_msgs/msg/EventArray").encode())
@@ -140,7 +140,7 @@ def test_unindexed_mcap_falls_back_to_the_scan(tmp_path):
 def test_db3_quick_info_through_the_sqlite_index(tmp_path, monkeypatch):
     ev = random_events(30_000, seed=7, span_us=600_000)
     bag = tmp_path / "bag"
-    from evperiscope.io.ros2_msgs import typestore
+    from evperiscope.io.ros2.messages import typestore
 
     store = typestore()
     with BagWriter(bag, version=8, storage_plugin=StoragePlugin.SQLITE3) as w:

@@ -57,10 +57,11 @@ from ..events import EVENT_DTYPE
 from . import cdr
 from ._stream import finish_stream, progress
 from .base import SourceInfo, TopicInfo
-from .ros2 import (_POSE_TYPES, BagEventSource, _camera_from_msg, _checked_topic, _EventDecoder, _pose_of,
-                   _stamp_ns, _T_from_pose, _topics_line, clip_to_sensor_if, collect_poses, counts_and_range,
-                   estimate_events, event_topic_type, rosbags_messages)
-from .ros2_msgs import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type
+from .ros2.bag import _topics_line, rosbags_messages
+from .ros2.decode import (BagEventSource, _EventDecoder, clip_to_sensor_if, counts_and_range, estimate_events,
+                          event_topic_type)
+from .ros2.messages import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, EVENT_TYPES, normalize_type
+from .ros2.streams import _POSE_TYPES, _camera_from_msg, _checked_topic, _pose_of, _stamp_ns, _T_from_pose, collect_poses
 
 BAG_MAGIC = b"#ROSBAG V2.0\n"
 _OP_MSG, _OP_BAG_HEADER, _OP_CHUNK, _OP_CONNECTION = 0x02, 0x03, 0x05, 0x07
