@@ -19,7 +19,6 @@ ROOT = Path(__file__).resolve().parents[1] / "evperiscope"
 
 KNOWN: dict[str, set[str]] = {
     "functions over the line limit": {
-        "evperiscope/bench/io.py run",
         "evperiscope/bench/pipeline.py run",
         "evperiscope/bench/viz.py run",
         "evperiscope/cli/run.py main",
@@ -34,7 +33,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope.io.base <-> evperiscope.io.live",
     },
     "layer violations": {
-        "evperiscope.bench.io declares command-line arguments (argparse only in cli/)",
         "evperiscope.bench.mapping declares command-line arguments (argparse only in cli/)",
         "evperiscope.bench.pipeline declares command-line arguments (argparse only in cli/)",
         "evperiscope.bench.sim declares command-line arguments (argparse only in cli/)",

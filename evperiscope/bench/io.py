@@ -23,8 +23,7 @@ import numpy as np
 from ..events import EVENT_DTYPE, rechunk_by_time
 from ..report import Report
 
-HELP = "decode throughput (events/s) per format: EventArray, EventPacket codecs, Prophesee RAW, HDF5, AEDAT4"
-
+W, H = 640, 480  # the synthetic sensor
 REAL_DIR = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 REAL_FILES = [
     ("EventPacket evt3 (.db3, real)", "ros2_event_camera/test_events_1"),
@@ -33,13 +32,6 @@ REAL_FILES = [
     ("Prophesee EVT 3.0 RAW (real)", "prophesee_raw/evt3_1280x720_street.raw"),
     ("AEDAT4 (real)", "dvxplorer_aedat4/dvxplorer_320x240_person.aedat4"),
 ]
-
-
-def add_arguments(p) -> None:
-    p.add_argument("--events", type=int, default=1_000_000, help="synthetic events per format (default %(default)s)")
-    p.add_argument("--repeats", type=int, default=3, help="timed runs per figure, best kept (default %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="RNG seed of the synthetic events")
-    p.add_argument("--no-real", action="store_true", help="skip the real recordings even when present")
 
 
 def synthetic_events(n: int, seed: int = 0, width: int = 640, height: int = 480,
@@ -82,46 +74,35 @@ def _peak_mb(make) -> float:
         tracemalloc.stop()
 
 
-def run(args) -> Report:
-    from ..io import codecs
-    from ..io.aedat4 import Aedat4EventSource, write_aedat4
-    from ..io.base import open_source
-    from ..io.hdf5 import Hdf5EventSource, write_hdf5
-    from ..io.prophesee import RawEventSource, write_raw
+class _Rates:
+    """The decode-throughput table and its ``{"format [path]": events/s}`` dict, filled row by row."""
 
-    n = max(1000, int(args.events))
-    reps = max(1, int(args.repeats))
-    ev = synthetic_events(n, args.seed)
-    W, H = 640, 480
-    rep = Report(f"evperiscope bench io: decode throughput ({n:,} synthetic events, best of {reps})")
-    tab = rep.table("decode throughput", ["format", "path", "events", "time_s", "Mev_per_s"])
-    data: dict[str, float] = {}
-    peaks: dict[str, float] = {}
+    def __init__(self, rep: Report):
+        self.tab = rep.table("decode throughput", ["format", "path", "events", "time_s", "Mev_per_s"])
+        self.data: dict[str, float] = {}
 
-    def add(fmt: str, path: str, count: int, dt: float) -> None:
+    def add(self, fmt: str, path: str, count: int, dt: float) -> None:
         rate = count / dt if dt > 0 else float("inf")
-        tab.add(fmt, path, count, dt, rate / 1e6)
-        data[f"{fmt} [{path}]"] = rate
+        self.tab.add(fmt, path, count, dt, rate / 1e6)
+        self.data[f"{fmt} [{path}]"] = rate
 
-    # ---------------------------------------------------------- EventArray CDR (io-ros)
+
+def _event_array(rates: _Rates, rep: Report, n: int, reps: int, seed: int) -> None:
+    """EventArray CDR (the io-ros extra): skipped with a note when it is not installed."""
     try:
-        from ..io import ros2
+        from .decode import bench_decode
 
-        if hasattr(ros2, "bench_decode"):
-            for name, rate in ros2.bench_decode(n_events=n, repeats=reps, seed=args.seed):
-                add("EventArray (dv_ros2_msgs)", name, n, n / rate)
-        else:  # measure through the writer and reader ourselves
-            with tempfile.TemporaryDirectory() as d:
-                p = Path(d) / "bench.mcap"
-                with ros2.McapWriter(p) as w:
-                    for pkt in rechunk_by_time(ev, 1000):
-                        w.write_events("/dvs/events", pkt, W, H)
-                add("EventArray (dv_ros2_msgs)", "MCAP write + McapEventSource read", n,
-                    _best(lambda: _drain(lambda: ros2.McapEventSource(p)), reps))
+        for name, rate in bench_decode(n_events=n, repeats=reps, seed=seed):
+            rates.add("EventArray (dv_ros2_msgs)", name, n, n / rate)
     except ImportError as exc:
         rep.notes.append(f"EventArray benchmark skipped: {exc}")
 
-    # ---------------------------------------------------------- EventPacket codecs
+
+def _event_packets(rates: _Rates, rep: Report, ev: np.ndarray, reps: int) -> None:
+    """The EventPacket codecs on about 1 ms packets, state carried across packets, and their encoders."""
+    from ..io import codecs
+
+    n = ev.shape[0]
     tb0 = int(ev["t"][0]) * 1000
     for enc in ("evt3", "libcaer_cmp", "libcaer", "mono"):
         packets = []
@@ -141,12 +122,22 @@ def run(args) -> Report:
         got = decode_all()  # warm-up (numba compile) + check
         if got != n:
             rep.notes.append(f"{enc}: decoded {got} of {n} events (round trip mismatch)")
-        add(f"EventPacket {enc}", "codec, 1 ms packets", n, _best(decode_all, reps))
+        rates.add(f"EventPacket {enc}", "codec, 1 ms packets", n, _best(decode_all, reps))
         t_enc = _best(lambda enc=enc: [codecs.encode(enc, p, int(p["t"][0]) * 1000 if enc != "evt3" else tb0)
                                        for p in rechunk_by_time(ev, 1000)], 1)
-        add(f"EventPacket {enc}", "encoder, 1 ms packets", n, t_enc)
+        rates.add(f"EventPacket {enc}", "encoder, 1 ms packets", n, t_enc)
 
-    # ---------------------------------------------------------- files
+
+def _files(rates: _Rates, rep: Report, ev: np.ndarray, reps: int) -> dict[str, float]:
+    """Prophesee RAW, HDF5 and AEDAT4 files written and read back; returns the peak traced MB while
+    streaming each one (a second table)."""
+    from ..io import codecs
+    from ..io.aedat4 import Aedat4EventSource, write_aedat4
+    from ..io.hdf5 import Hdf5EventSource, write_hdf5
+    from ..io.prophesee import RawEventSource, write_raw
+
+    n = ev.shape[0]
+    peaks: dict[str, float] = {}
     rel = ev.copy()
     rel["t"] -= rel["t"][0]  # RAW test files carry camera-clock times
     with tempfile.TemporaryDirectory() as d:
@@ -157,18 +148,20 @@ def run(args) -> Report:
             payload = p.read_bytes()
             dec = codecs.get_decoder(enc)
             dec(payload, W, H)  # warm-up
-            add(f"Prophesee {enc.upper()} RAW", "codec, whole payload", n, _best(lambda: dec(payload, W, H), reps))
-            add(f"Prophesee {enc.upper()} RAW", "RawEventSource.chunks", n,
-                _best(lambda p=p: _drain(lambda: RawEventSource(p)), reps))
+            rates.add(f"Prophesee {enc.upper()} RAW", "codec, whole payload", n,
+                      _best(lambda: dec(payload, W, H), reps))
+            rates.add(f"Prophesee {enc.upper()} RAW", "RawEventSource.chunks", n,
+                      _best(lambda p=p: _drain(lambda: RawEventSource(p)), reps))
         p = d / "bench.h5"
-        t_w = _best(lambda: write_hdf5(p, ev, W, H), 1)
-        add("HDF5 (original layout)", "write_hdf5", n, t_w)
-        add("HDF5 (original layout)", "Hdf5EventSource.chunks", n, _best(lambda: _drain(lambda: Hdf5EventSource(p)), reps))
+        rates.add("HDF5 (original layout)", "write_hdf5", n, _best(lambda: write_hdf5(p, ev, W, H), 1))
+        rates.add("HDF5 (original layout)", "Hdf5EventSource.chunks", n,
+                  _best(lambda: _drain(lambda: Hdf5EventSource(p)), reps))
         m = min(n, 300_000)  # the AEDAT4 writer fills dv EventStores per event
         p = d / "bench.aedat4"
-        t_w = _best(lambda: write_aedat4(p, ev[:m], W, H), 1)
-        add("AEDAT4 (dv-processing)", "write_aedat4 (push_back per event)", m, t_w)
-        add("AEDAT4 (dv-processing)", "Aedat4EventSource.chunks", m, _best(lambda: _drain(lambda: Aedat4EventSource(p)), reps))
+        rates.add("AEDAT4 (dv-processing)", "write_aedat4 (push_back per event)", m,
+                  _best(lambda: write_aedat4(p, ev[:m], W, H), 1))
+        rates.add("AEDAT4 (dv-processing)", "Aedat4EventSource.chunks", m,
+                  _best(lambda: _drain(lambda: Aedat4EventSource(p)), reps))
 
         # peak memory while streaming (numpy allocations, tracemalloc): bounded by chunk / block sizes
         mem = rep.table("peak memory while streaming", ["reader", "events", "recording_MB", "peak_MB"])
@@ -179,26 +172,45 @@ def run(args) -> Report:
             pk = _peak_mb(make)
             mem.add(label, count, count * EVENT_DTYPE.itemsize / 1e6, pk)
             peaks[label] = pk
+    return peaks
 
-    # ---------------------------------------------------------- real recordings
-    if not getattr(args, "no_real", False):
-        if REAL_DIR.is_dir():
-            import warnings
 
-            for fmt, relpath in REAL_FILES:
-                p = REAL_DIR / relpath
-                if not p.exists():
-                    continue
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    cnt = _drain(lambda p=p: open_source(p))
-                    dt = _best(lambda p=p: _drain(lambda: open_source(p)), reps)
-                add(fmt, "open_source(...).chunks", cnt, dt)
-        else:
-            rep.notes.append(f"real recordings not found at {REAL_DIR}; synthetic data only")
+def _real(rates: _Rates, rep: Report, reps: int) -> None:
+    """The full read of the real recordings of ``REAL_DIR`` that are present."""
+    import warnings
+
+    from ..io.base import open_source
+
+    if not REAL_DIR.is_dir():
+        rep.notes.append(f"real recordings not found at {REAL_DIR}; synthetic data only")
+        return
+    for fmt, relpath in REAL_FILES:
+        p = REAL_DIR / relpath
+        if not p.exists():
+            continue
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cnt = _drain(lambda p=p: open_source(p))
+            dt = _best(lambda p=p: _drain(lambda: open_source(p)), reps)
+        rates.add(fmt, "open_source(...).chunks", cnt, dt)
+
+
+def report(n_events: int = 1_000_000, repeats: int = 3, seed: int = 0, real: bool = True) -> Report:
+    """Decode (and encode / write) throughput of every format on ``n_events`` seeded synthetic events,
+    best of ``repeats``; ``real``: the real recordings too, when present."""
+    n = max(1000, int(n_events))
+    reps = max(1, int(repeats))
+    ev = synthetic_events(n, seed)
+    rep = Report(f"evperiscope bench io: decode throughput ({n:,} synthetic events, best of {reps})")
+    rates = _Rates(rep)
+    _event_array(rates, rep, n, reps, seed)
+    _event_packets(rates, rep, ev, reps)
+    peaks = _files(rates, rep, ev, reps)
+    if real:
+        _real(rates, rep, reps)
     rep.notes.append("target: EventArray decoding >= 5 Mev/s (issue 2); "
                      "rates are events/s of the whole path named, on this machine, in this run")
-    rep.data["events_per_s"] = data
+    rep.data["events_per_s"] = rates.data
     rep.data["peak_MB"] = peaks
     rep.data["n_events"] = n
     return rep
