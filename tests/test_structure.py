@@ -29,9 +29,7 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/sim/simulator.py __init__",
         "evperiscope/viz/rerun_bridge.py _on_window",
     },
-    "import circles": {
-        "evperiscope.io.base <-> evperiscope.io.live",
-    },
+    "import circles": set(),
     "layer violations": {
         "evperiscope.bench.mapping declares command-line arguments (argparse only in cli/)",
         "evperiscope.bench.pipeline declares command-line arguments (argparse only in cli/)",

@@ -3,7 +3,7 @@
 Import what you need from here; heavy dependencies (h5py, dv-processing,
 mcap, rosbags) load lazily on first use of a name.
 
-Readers (all :class:`~evperiscope.io.base.EventSource`): ``open_source(path)``
+Readers (all :class:`~evperiscope.io.source.EventSource`): ``open_source(path)``
 picks one by extension / magic bytes; ``McapEventSource``, ``Db3EventSource``
 (ROS 2), ``RosbagEventSource`` (ROS 1), ``Hdf5EventSource``, ``Aedat4EventSource``, ``RawEventSource``.
 Writers: ``McapWriter``, ``Hdf5Writer`` / ``write_hdf5``, ``Aedat4Writer`` /
@@ -16,7 +16,7 @@ from __future__ import annotations
 import importlib
 
 _LAZY = {
-    "EventSource": "base", "SourceInfo": "base", "TopicInfo": "base", "open_source": "base",
+    "EventSource": "source", "SourceInfo": "source", "TopicInfo": "source", "open_source": "base",
     "codecs": None,
     "Hdf5EventSource": "hdf5", "Hdf5Writer": "hdf5", "write_hdf5": "hdf5",
     "Aedat4EventSource": "aedat4", "Aedat4Writer": "aedat4", "write_aedat4": "aedat4",

@@ -22,7 +22,7 @@ import numpy as np
 from ..errors import InputError
 from ..events import EVENT_DTYPE
 from ._stream import finish_stream, progress
-from .base import EventSource, SourceInfo
+from .source import EventSource, SourceInfo
 
 
 def _dv():
@@ -266,7 +266,7 @@ class Aedat4EventSource(EventSource):
             n += len(b)
 
     def info(self, progress_bar: bool = False) -> SourceInfo:
-        from .base import TopicInfo
+        from .source import TopicInfo
         from .prophesee import _accumulate
 
         if self._rec is None:
@@ -307,7 +307,7 @@ class Aedat4EventSource(EventSource):
         counts come from the same table. Without a usable table (none written, cut or corrupt)
         this is :meth:`info`, the full scan.
         """
-        from .base import TopicInfo
+        from .source import TopicInfo
 
         if self._rec is None:
             self.open()

@@ -27,7 +27,7 @@ import numpy as np
 from ..errors import InputError
 from ..events import EVENT_DTYPE
 from ._stream import finish_stream, progress, warn
-from .base import EventSource, SourceInfo
+from .source import EventSource, SourceInfo
 
 _NAMES = {"x": ("x",), "y": ("y",), "t": ("t", "ts", "timestamps", "timestamp"), "p": ("p", "polarity", "pol")}
 H5_CHUNK = 1 << 16

@@ -1,6 +1,6 @@
 """Live event sources: a DV network stream or a connected event camera.
 
-Two :class:`~evperiscope.io.base.EventSource` subclasses make the pipeline
+Two :class:`~evperiscope.io.source.EventSource` subclasses make the pipeline
 run on events as they happen:
 
 * :class:`DvNetworkSource` (``dv://HOST:PORT`` or ``tcp://HOST:PORT``): a
@@ -46,7 +46,7 @@ from numba import njit
 
 from ..errors import DataWarning, InputError
 from ..events import EVENT_DTYPE, StreamStats, concat, reorder
-from .base import EventSource, SourceInfo
+from .source import EventSource, SourceInfo
 
 DEFAULT_HOST = "127.0.0.1"
 """Host used when a ``dv://`` / ``tcp://`` address names only a port."""

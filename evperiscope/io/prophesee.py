@@ -25,7 +25,7 @@ from ..errors import InputError
 from ..events import EVENT_DTYPE
 from . import codecs
 from ._stream import finish_stream, progress, warn
-from .base import EventSource, SourceInfo
+from .source import EventSource, SourceInfo
 
 BLOCK_BYTES = 1 << 20  # multiple of 4: whole EVT2 / EVT3 words; bounds memory per block
 PROBE_BYTES = 1 << 16  # quick_info: bytes decoded per probe (the tail and the rollover probes)

@@ -56,7 +56,7 @@ from ..errors import DataWarning, InputError
 from ..events import EVENT_DTYPE
 from . import cdr
 from ._stream import finish_stream, progress
-from .base import SourceInfo, TopicInfo
+from .source import SourceInfo, TopicInfo
 from .ros2.bag import _topics_line, rosbags_messages
 from .ros2.decode import (BagEventSource, _EventDecoder, clip_to_sensor_if, counts_and_range, estimate_events,
                           event_topic_type)

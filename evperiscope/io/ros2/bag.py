@@ -10,7 +10,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from ...errors import InputError
-from ..base import TopicInfo
+from ..source import TopicInfo
 from .mcap_file import MCAP_MAGIC, _McapFile
 from .messages import normalize_type
 

@@ -9,7 +9,7 @@ import numpy as np
 from ...errors import InputError
 from ...events import clip_to_sensor, concat
 from .. import cdr
-from ..base import EventSource, TopicInfo
+from ..source import EventSource, TopicInfo
 from .bag import _topics_line
 from .messages import EVENT_ARRAY_TYPES, EVENT_TYPES
 

@@ -13,7 +13,7 @@ from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 
-from ..base import TopicInfo
+from ..source import TopicInfo
 from .messages import normalize_type
 
 

@@ -12,7 +12,7 @@ from ...errors import DataWarning, InputError
 from ...events import StreamStats, empty_events, reorder
 from .. import cdr
 from .._stream import prefetch, reorder_flagged
-from ..base import SourceInfo, TopicInfo
+from ..source import SourceInfo, TopicInfo
 from .bag import Bag, _file_identity, _topics_line
 from .decode import (BagEventSource, _EventDecoder, clip_to_sensor_if, counts_and_range, estimate_events,
                      event_topic_type)

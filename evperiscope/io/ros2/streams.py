@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import DataWarning, InputError
-from ..base import TopicInfo
+from ..source import TopicInfo
 from .bag import Bag, list_topics, _topics_line
 from .messages import EVENT_TYPES, typestore
 
