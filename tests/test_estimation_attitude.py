@@ -10,10 +10,10 @@ import pytest
 from evperiscope.camera import default_camera
 from evperiscope.config import Config
 from evperiscope.errors import InputError
-from evperiscope.estimation.attitude import (AttitudeSample, AttitudeTable, camera_gravity, gravity_in,
-                                             read_attitude)
+from evperiscope.estimation.attitude import AttitudeLoader, AttitudeSample, AttitudeTable, camera_gravity, gravity_in
 from evperiscope.estimation.ekf import PoseEKF, gravity_hx_jac, hx, state_from_T
 from evperiscope.geometry import QuadGeometry, T_from_pose, pose_from_T, rot_from_euler_zyx, rot_from_rotvec, rot_z
+from evperiscope.io.attitude import attitude_pose_stream, attitude_poses
 
 from _util import real_path
 
@@ -231,10 +231,10 @@ def test_missing_or_wrong_attitude_topic_is_one_clear_error(capsys):
 
     bag = real_path("ros2_event_camera/test_events_2/test_events_2_0.mcap")
     with pytest.raises(InputError, match="no topic '/uav/vio/odom'; available topics"):
-        read_attitude(bag, "/uav/vio/odom")
+        attitude_poses(bag, "/uav/vio/odom")
     aedat = real_path("dvxplorer_aedat4/dvxplorer_320x240_person.aedat4")
     with pytest.raises(InputError, match="needs a ROS bag"):
-        read_attitude(aedat, "/uav/vio/odom")
+        attitude_poses(aedat, "/uav/vio/odom")
     for src in (bag, aedat):
         rc = main(["run", str(src), "--attitude-topic", "/uav/vio/odom", "--no-progress"])
         err = capsys.readouterr().err
@@ -253,7 +253,7 @@ def test_run_attitude_topic_on_a_simulated_bag(tmp_path, capsys):
     Simulator.from_scenario("hover-6m", seed=3, duration_s=0.7).run_to_mcap(bag, progress=False)
     cfg = tmp_path / "c.toml"
     cfg.write_text("[estimation]\nmax_altitude_m = 8.3\n")
-    tab = read_attitude(bag, "/uav/vio/odom")
+    tab = AttitudeTable.from_poses(*attitude_poses(bag, "/uav/vio/odom"))
     assert 18 <= len(tab) <= 22  # 30 Hz VIO over 0.7 s
     errs = {}
     for name, extra in (("vis", []), ("att", ["--attitude-topic", "/uav/vio/odom"])):
@@ -272,20 +272,19 @@ def test_run_attitude_topic_on_a_simulated_bag(tmp_path, capsys):
 
 
 def test_background_loader_answers_like_the_table_and_reports_errors(tmp_path):
-    """read_attitude(..., background=True): the topic is checked at once (one clear error), the samples
+    """AttitudeLoader(*attitude_pose_stream(...)): the topic is checked at once (one clear error), the samples
     come from a thread while the run goes; every query (forward, then back after a seek) gives the
     finished table's answer; an error of the reader surfaces in nearest()."""
-    from evperiscope.estimation.attitude import AttitudeLoader
     from evperiscope.sim.simulator import Simulator
 
     bag = tmp_path / "h2.mcap"
     Simulator.from_scenario("hover-2m", seed=5, duration_s=0.5).run_to_mcap(bag, progress=False)
-    tab = read_attitude(bag, "/uav/vio/odom")
+    tab = AttitudeTable.from_poses(*attitude_poses(bag, "/uav/vio/odom"))
     with pytest.raises(InputError, match="no topic '/nope'"):
-        read_attitude(bag, "/nope", background=True)
+        attitude_pose_stream(bag, "/nope")
     with pytest.raises(InputError, match="has type 'dv_ros2_msgs/msg/EventArray'"):
-        read_attitude(bag, "/dvs/events", background=True)
-    loader = read_attitude(bag, "/uav/vio/odom", background=True)
+        attitude_pose_stream(bag, "/dvs/events")
+    loader = AttitudeLoader(*attitude_pose_stream(bag, "/uav/vio/odom"))
     assert isinstance(loader, AttitudeLoader) and loader.expected == len(tab)
     t0, t1 = int(tab.t_us[0]), int(tab.t_us[-1])
     queries = list(range(t0 - 50_000, t1 + 50_000, 5000)) + [t0 + 20_000, t0]  # then a seek back

@@ -1,5 +1,5 @@
 """ROS 1 bags (.bag): pose topics for --attitude-topic and the ground truth (io.ros1.iter_poses / check_topic,
-read_attitude, read_ground_truth, run)."""
+io.attitude, read_ground_truth, run)."""
 
 from __future__ import annotations
 
@@ -14,10 +14,11 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from evperiscope.cli.main import main
 from evperiscope.errors import InputError
-from evperiscope.estimation.attitude import AttitudeLoader, AttitudeTable, read_attitude
+from evperiscope.estimation.attitude import AttitudeLoader, AttitudeTable
 from evperiscope.events import rechunk_by_time
 from evperiscope.geometry import quat_xyzw_from_rot
 from evperiscope.io import ros1
+from evperiscope.io.attitude import attitude_pose_stream, attitude_poses
 from evperiscope.runtime import GT_TOPIC, read_ground_truth
 
 from _util import random_events
@@ -147,7 +148,8 @@ def test_iter_poses_gives_the_stamps_and_poses_lazily(pose_bag):
 def test_read_attitude_gives_the_known_gravity(pose_bag, background):
     path, known = pose_bag
     ref = AttitudeTable.from_poses(known["t_us"], known["T_odom"])
-    tab = read_attitude(path, "/odom", background=background)
+    tab = AttitudeLoader(*attitude_pose_stream(path, "/odom")) if background else \
+        AttitudeTable.from_poses(*attitude_poses(path, "/odom"))
     if background:
         assert isinstance(tab, AttitudeLoader) and tab.expected == N_POSES
         assert len(tab.wait()) == N_POSES
@@ -171,17 +173,17 @@ def test_missing_or_wrong_pose_topic_is_one_clear_error(pose_bag, tmp_path):
              ("/dvs/events", "has type 'dvs_msgs/msg/EventArray'")]
     for topic, text in cases:
         for call in (lambda: ros1.check_topic(path, topic), lambda: next(ros1.iter_poses(path, topic)),
-                     lambda: read_attitude(path, topic), lambda: read_attitude(path, topic, background=True)):
+                     lambda: attitude_poses(path, topic), lambda: attitude_pose_stream(path, topic)):
             with pytest.raises(InputError) as exc:
                 call()
             assert text in str(exc.value) and "\n" not in str(exc.value) and "uav.bag" in str(exc.value)
     not_bag = tmp_path / "x.aedat4"
     not_bag.write_bytes(b"#!AER-DAT4.0\r\n")
     with pytest.raises(InputError, match=r"needs a ROS bag \(\.mcap, \.db3, a bag folder or \.bag\)"):
-        read_attitude(not_bag, "/odom")
+        attitude_poses(not_bag, "/odom")
     active = tmp_path / "rec.bag.active"  # a ROS 1 bag by its magic
     active.write_bytes(path.read_bytes())
-    assert read_attitude(active, "/odom").t_us.shape == (N_POSES,)
+    assert attitude_poses(active, "/odom")[0].shape == (N_POSES,)
 
 
 def test_ground_truth_topic_of_a_ros1_bag(pose_bag):

@@ -38,8 +38,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope.control.closed_loop imports evperiscope.runtime (control -> runtime)",
         "evperiscope.control.closed_loop imports evperiscope.sim.dynamics (control -> sim)",
         "evperiscope.control.closed_loop imports evperiscope.sim.simulator (control -> sim)",
-        "evperiscope.estimation.attitude imports evperiscope.io.ros1 (estimation -> io)",
-        "evperiscope.estimation.attitude imports evperiscope.io.ros2 (estimation -> io)",
         "evperiscope.eval.control declares command-line arguments (argparse only in cli/)",
         "evperiscope.eval.control imports argparse (argparse only in cli/)",
         "evperiscope.eval.localization declares command-line arguments (argparse only in cli/)",

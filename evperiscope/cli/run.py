@@ -147,9 +147,10 @@ def main(args) -> int:
         raise InputError(f"--end ({args.end} s) must come after --start ({args.start} s)")
     attitude = None
     if args.attitude_topic:
-        from ..estimation.attitude import read_attitude
+        from ..estimation.attitude import AttitudeLoader
+        from ..io.attitude import attitude_pose_stream
 
-        attitude = read_attitude(args.source, args.attitude_topic, background=True)  # read while running
+        attitude = AttitudeLoader(*attitude_pose_stream(args.source, args.attitude_topic))  # read while running
     # a bag of any kind (by the reader that opened it: a recorder's unindexed FILE.bag.active too) may hold
     # the ground-truth topic; other formats have none
     is_bag = any(k in str(info.format) for k in ("mcap", "db3", "rosbag1"))

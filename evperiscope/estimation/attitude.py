@@ -12,15 +12,16 @@ The measurement is the gravity direction in the UAV body frame,
 (:func:`~evperiscope.estimation.ekf.gravity_hx_jac`): two degrees of freedom, no yaw.
 
 Here: :class:`AttitudeSample` (one stamped gravity direction), :class:`AttitudeTable`
-(a sorted table, e.g. a bag's odometry topic: 30 Hz x 10 min is 18,000 rows),
-:func:`camera_gravity` and :func:`read_attitude`.
+(a sorted table, e.g. a bag's odometry topic), :class:`AttitudeLoader` (the table filled by a
+background thread) and :func:`camera_gravity`. The poses of a bag topic come from
+:mod:`evperiscope.io.attitude`: ``AttitudeTable.from_poses(*attitude_poses(path, topic))``,
+``AttitudeLoader(*attitude_pose_stream(path, topic))``.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -130,8 +131,9 @@ class AttitudeTable:
 
 
 class AttitudeLoader:
-    """An attitude table filled by a background thread while the run goes (``read_attitude(...,
-    background=True)``): the run starts at once instead of after a pass over the whole bag.
+    """An attitude table filled by a background thread while the run goes
+    (``AttitudeLoader(*attitude_pose_stream(path, topic))``): the run starts at once instead of after a
+    pass over the whole bag.
 
     ``make_iter()`` yields ``(t_us, T_world_body (4, 4))`` in the bag's order (gravity-aligned poses, as
     :meth:`AttitudeTable.from_poses`). :meth:`nearest` (same answer as the finished table's) waits,
@@ -227,43 +229,4 @@ def pick_sample(attitude, t_us: int, max_age_us: int) -> AttitudeSample | None:
     return attitude.nearest(t_us, max_age_us)
 
 
-def _pose_reader(p: Path, topic: str):
-    """The module reading pose topics of ``p``: :mod:`evperiscope.io.ros1` for a ROS 1 bag (``.bag`` or the
-    ``#ROSBAG V`` magic), :mod:`evperiscope.io.ros2` for a ROS 2 bag (.mcap, .db3, a bag folder)."""
-    try:
-        from ..io import ros1, ros2
-    except ImportError as e:  # pragma: no cover - rosbags is a declared dependency
-        raise InputError(f"reading the attitude topic needs the ROS bag readers: {e}") from None
-    if ros1.is_ros1_bag(p):
-        return ros1
-    if p.is_dir() or p.suffix.lower() in (".mcap", ".db3"):
-        return ros2
-    raise InputError(f"--attitude-topic {topic} needs a ROS bag (.mcap, .db3, a bag folder or .bag); "
-                     f"{p.name} is not one")
-
-
-def read_attitude(path, topic: str, background: bool = False) -> "AttitudeTable | AttitudeLoader":
-    """The attitude table of a bag topic (nav_msgs/Odometry, PoseStamped, PoseWithCovarianceStamped).
-
-    ROS 2 (.mcap, .db3, a bag folder) and ROS 1 bags (.bag). The orientation must be gravity-aligned
-    (an odom / map frame with +Z up; its yaw may drift). One clear :class:`~evperiscope.errors.InputError`
-    when the source is not a ROS bag, the topic is missing or of another type, or it holds no message.
-    ``background=True``: an :class:`AttitudeLoader` reading the topic while the run goes (the topic and its
-    type are checked now, from the bag's summary / index; the messages are read by its thread: reading
-    them first took 0.66 s per 10 s of a 20 Mev/s bag, 70 % of the time to read its events).
-    """
-    p = Path(path)
-    reader = _pose_reader(p, topic)
-    if background:
-        n = reader.check_topic(p, topic)
-        if n == 0:
-            raise InputError(f"{p.name}: attitude topic {topic} holds no message")
-        return AttitudeLoader(lambda: reader.iter_poses(p, topic), expected=n)
-    ts, T = reader.read_poses(p, topic)
-    if len(ts) == 0:
-        raise InputError(f"{p.name}: attitude topic {topic} holds no message")
-    return AttitudeTable.from_poses(ts, T)
-
-
-__all__ = ["AttitudeLoader", "AttitudeSample", "AttitudeTable", "GRAVITY_WORLD", "camera_gravity", "gravity_in", "pick_sample",
-           "read_attitude"]
+__all__ = ["AttitudeLoader", "AttitudeSample", "AttitudeTable", "GRAVITY_WORLD", "camera_gravity", "gravity_in", "pick_sample"]
