@@ -57,7 +57,6 @@ KNOWN: dict[str, set[str]] = {
     "modules over the line limit": {
         "evperiscope/estimation/ekf.py",
         "evperiscope/eval/navigation.py",
-        "evperiscope/io/ros1.py",
         "evperiscope/perception/cluster.py",
         "evperiscope/perception/fastdecay.py",
         "evperiscope/sim/dynamics.py",
