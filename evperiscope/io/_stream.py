@@ -27,23 +27,33 @@ def finish_stream(raw: Iterable[np.ndarray], source, t_start_us: int | None, t_e
     source.stats = stats = StreamStats()  # counts of this pass only
     limit = max(1, int(source.chunk_events))
     try:
-        for ch in reorder(raw, max(0, int(source.reorder_buffer_us)), stats):
-            t = ch["t"]
-            if t_start_us is not None and t[-1] < t_start_us:
-                continue
-            if t_start_us is not None and t[0] < t_start_us:
-                ch = ch[int(np.searchsorted(t, t_start_us, side="left")):]
-                t = ch["t"]
-            stop = False
-            if t_end_us is not None and t.shape[0] and t[-1] >= t_end_us:
-                ch = ch[: int(np.searchsorted(t, t_end_us, side="left"))]
-                stop = True
-            for i in range(0, ch.shape[0], limit):
-                yield ch[i:i + limit]
-            if stop:
-                return
+        yield from cut_range(reorder(raw, max(0, int(source.reorder_buffer_us)), stats), t_start_us, t_end_us, limit)
     finally:
         stats.warn(source.path.name)
+
+
+def cut_chunk(ch: np.ndarray, t_start_us: int | None, t_end_us: int | None) -> tuple[np.ndarray, bool]:
+    """The events of the time-sorted chunk ``ch`` in ``[t_start_us, t_end_us)`` (None: unbounded), and
+    whether ``ch`` reaches ``t_end_us`` (the stream ends with it)."""
+    t = ch["t"]
+    if t_start_us is not None and t[0] < t_start_us:
+        ch = ch[int(np.searchsorted(t, t_start_us, side="left")):]
+        t = ch["t"]
+    if t_end_us is not None and t.shape[0] and t[-1] >= t_end_us:
+        return ch[: int(np.searchsorted(t, t_end_us, side="left"))], True
+    return ch, False
+
+
+def cut_range(chunks: Iterable[np.ndarray], t_start_us: int | None, t_end_us: int | None,
+              limit: int) -> Iterator[np.ndarray]:
+    """The events of time-sorted ``chunks`` in ``[t_start_us, t_end_us)``, in pieces of at most ``limit``;
+    stops after the first chunk reaching ``t_end_us``."""
+    for ch in chunks:
+        ch, end = cut_chunk(ch, t_start_us, t_end_us)
+        for i in range(0, ch.shape[0], limit):
+            yield ch[i:i + limit]
+        if end:
+            return
 
 
 def reorder_flagged(batches: Iterable[tuple[np.ndarray, bool]], buffer_us: int,

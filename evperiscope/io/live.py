@@ -46,6 +46,7 @@ from numba import njit
 
 from ..errors import DataWarning, InputError
 from ..events import EVENT_DTYPE, StreamStats, concat, reorder
+from ._stream import cut_chunk
 from .source import EventSource, SourceInfo
 
 DEFAULT_HOST = "127.0.0.1"
@@ -392,14 +393,7 @@ class LiveEventSource(EventSource):
             self.open()
         limit = max(1, int(self.chunk_events))
         for ch in reorder(self._packets(), max(0, int(self.reorder_buffer_us)), self.stats):
-            t = ch["t"]
-            if t_start_us is not None and t[0] < t_start_us:
-                ch = ch[int(np.searchsorted(t, t_start_us, side="left")):]
-                t = ch["t"]
-            stop = False
-            if t_end_us is not None and t.shape[0] and t[-1] >= t_end_us:
-                ch = ch[: int(np.searchsorted(t, t_end_us, side="left"))]
-                stop = True
+            ch, stop = cut_chunk(ch, t_start_us, t_end_us)
             for i in range(0, ch.shape[0], limit):
                 part = ch[i:i + limit]
                 self._n_delivered += int(part.shape[0])

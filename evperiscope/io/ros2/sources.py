@@ -11,7 +11,7 @@ import numpy as np
 from ...errors import DataWarning, InputError
 from ...events import StreamStats, empty_events, reorder
 from .. import cdr
-from .._stream import prefetch, reorder_flagged
+from .._stream import cut_range, prefetch, reorder_flagged
 from ..source import SourceInfo, TopicInfo
 from .bag import Bag, _file_identity, _topics_line
 from .decode import (BagEventSource, _EventDecoder, clip_to_sensor_if, counts_and_range, estimate_events,
@@ -167,30 +167,11 @@ class _Ros2EventSource(BagEventSource):
             batches = self._decoded_batches(stop, dec, start_ns)
             ordered = reorder(batches, self.reorder_buffer_us, self.stats)
         try:
-            yield from self._cut(ordered, t_start_us, t_end_us)
+            yield from cut_range(ordered, t_start_us, t_end_us, self.chunk_events)
         finally:
             ordered.close()
             batches.close()  # stops the reader thread when the consumer stops early
         self._finish()
-
-    def _cut(self, ordered, t_start_us: int | None, t_end_us: int | None) -> Iterator[np.ndarray]:
-        out: list[np.ndarray] = []
-        for c in ordered:
-            if t_start_us is not None and c["t"][0] < t_start_us:
-                c = c[np.searchsorted(c["t"], t_start_us, side="left"):]
-            if t_end_us is not None and c.shape[0] and c["t"][-1] >= t_end_us:
-                c = c[:np.searchsorted(c["t"], t_end_us, side="left")]
-                if c.shape[0]:
-                    out.append(c)
-                break
-            if c.shape[0] == 0:
-                continue
-            # the reorder buffer releases about one batch at a time: pass it on, split to chunk_events
-            for k in range(0, c.shape[0], self.chunk_events):
-                yield c[k:k + self.chunk_events]
-        for c in out:
-            for k in range(0, c.shape[0], self.chunk_events):
-                yield c[k:k + self.chunk_events]
 
     def _finish(self) -> None:
         self.stats.warn(self.path.name)
