@@ -32,6 +32,24 @@ def finish_stream(raw: Iterable[np.ndarray], source, t_start_us: int | None, t_e
         stats.warn(source.path.name)
 
 
+def scan_counts(inf, source, raw_chunks: Callable, total: int | None, unit: str = "ev",
+                enabled: bool = False) -> None:
+    """Count the events of ``raw_chunks(bar)``, streamed through :func:`finish_stream`, into the
+    :class:`~evperiscope.io.source.SourceInfo` ``inf`` (events, ON / OFF, time range), with a progress
+    bar of ``total`` ``unit`` when ``enabled``."""
+    with progress(total, source.path.name, unit=unit, enabled=enabled) as bar:
+        for ch in finish_stream(raw_chunks(bar), source, None, None):
+            if ch.shape[0] == 0:
+                continue
+            n_on = int(np.count_nonzero(ch["p"] > 0))
+            inf.n_events += ch.shape[0]
+            inf.n_on += n_on
+            inf.n_off += ch.shape[0] - n_on
+            t0, t1 = int(ch["t"][0]), int(ch["t"][-1]) + 1
+            inf.t_start_us = t0 if inf.t_start_us is None else min(inf.t_start_us, t0)
+            inf.t_end_us = t1 if inf.t_end_us is None else max(inf.t_end_us, t1)
+
+
 def cut_chunk(ch: np.ndarray, t_start_us: int | None, t_end_us: int | None) -> tuple[np.ndarray, bool]:
     """The events of the time-sorted chunk ``ch`` in ``[t_start_us, t_end_us)`` (None: unbounded), and
     whether ``ch`` reaches ``t_end_us`` (the stream ends with it)."""

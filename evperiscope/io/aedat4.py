@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..events import EVENT_DTYPE
-from ._stream import finish_stream, progress
-from .source import EventSource, SourceInfo
+from ..events import EVENT_DTYPE, clip_to_sensor
+from ._stream import finish_stream, scan_counts
+from .source import EventSource, SourceInfo, TopicInfo
 
 
 def _dv():
@@ -243,11 +243,7 @@ class Aedat4EventSource(EventSource):
             ev = _to_events(b.numpy())
             if bar is not None:
                 bar.update(ev.shape[0])
-            bad = (ev["x"] >= self.width) | (ev["y"] >= self.height)
-            nb = int(np.count_nonzero(bad))
-            if nb:
-                self.stats.out_of_bounds += nb
-                ev = ev[~bad]
+            ev = clip_to_sensor(ev, self.width, self.height, self.stats)
             if ev.shape[0]:
                 yield ev
 
@@ -266,16 +262,11 @@ class Aedat4EventSource(EventSource):
             n += len(b)
 
     def info(self, progress_bar: bool = False) -> SourceInfo:
-        from .source import TopicInfo
-        from .prophesee import _accumulate
-
         if self._rec is None:
             self.open()
         inf = SourceInfo(path=str(self.path), format=self.format, width=self.width, height=self.height,
                          event_topic=self.stream)
-        with progress(None, self.path.name, unit="ev", enabled=progress_bar) as bar:
-            for ch in finish_stream(self._raw_chunks(None, bar), self, None, None):
-                _accumulate(inf, ch)
+        scan_counts(inf, self, lambda bar: self._raw_chunks(None, bar), None, enabled=progress_bar)
         rec = self._rec
         for name in self._names:
             if rec.isStreamOfEventType(name):
@@ -307,8 +298,6 @@ class Aedat4EventSource(EventSource):
         counts come from the same table. Without a usable table (none written, cut or corrupt)
         this is :meth:`info`, the full scan.
         """
-        from .source import TopicInfo
-
         if self._rec is None:
             self.open()
         rows, ids = self._table_rows()

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..events import EVENT_DTYPE
-from ._stream import finish_stream, progress, warn
+from ..events import EVENT_DTYPE, clip_to_sensor
+from ._stream import finish_stream, scan_counts, warn
 from .source import EventSource, SourceInfo
 
 _NAMES = {"x": ("x",), "y": ("y",), "t": ("t", "ts", "timestamps", "timestamp"), "p": ("p", "polarity", "pol")}
@@ -241,11 +241,7 @@ class Hdf5EventSource(EventSource):
             ev = self._read(i, j)
             if bar is not None:
                 bar.update(j - i)
-            bad = (ev["x"] >= self.width) | (ev["y"] >= self.height)
-            nb = int(np.count_nonzero(bad))
-            if nb:
-                self.stats.out_of_bounds += nb
-                ev = ev[~bad]
+            ev = clip_to_sensor(ev, self.width, self.height, self.stats)
             if ev.shape[0]:
                 yield ev
 
@@ -262,13 +258,9 @@ class Hdf5EventSource(EventSource):
         yield from finish_stream(self._raw_chunks(start), self, t_start_us, t_end_us)
 
     def info(self, progress_bar: bool = False) -> SourceInfo:
-        from .prophesee import _accumulate
-
         self._require_open()
         inf = SourceInfo(path=str(self.path), format=self.format, width=self.width, height=self.height)
-        with progress(self.n_rows, self.path.name, unit="ev", enabled=progress_bar) as bar:
-            for ch in finish_stream(self._raw_chunks(0, bar), self, None, None):
-                _accumulate(inf, ch)
+        scan_counts(inf, self, lambda bar: self._raw_chunks(0, bar), self.n_rows, enabled=progress_bar)
         inf.extra["rows"] = self.n_rows
         inf.extra["out_of_bounds"] = self.stats.out_of_bounds
         if self.truncated:

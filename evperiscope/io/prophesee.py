@@ -24,7 +24,7 @@ import numpy as np
 from ..errors import InputError
 from ..events import EVENT_DTYPE
 from . import codecs
-from ._stream import finish_stream, progress, warn
+from ._stream import finish_stream, scan_counts, warn
 from .source import EventSource, SourceInfo
 
 BLOCK_BYTES = 1 << 20  # multiple of 4: whole EVT2 / EVT3 words; bounds memory per block
@@ -197,9 +197,7 @@ class RawEventSource(EventSource):
             self.open()
         inf = SourceInfo(path=str(self.path), format=self.format, width=self.width, height=self.height,
                          encoding=self.encoding)
-        with progress(self._size - self._offset, self.path.name, enabled=progress_bar) as bar:
-            for ch in finish_stream(self._raw_chunks(bar), self, None, None):
-                _accumulate(inf, ch)
+        scan_counts(inf, self, self._raw_chunks, self._size - self._offset, unit="B", enabled=progress_bar)
         st = self._last_state
         if st is not None:
             inf.n_triggers = st.n_triggers
@@ -342,18 +340,6 @@ class _ProbePlan:
     probe_bytes: int
     word: int
     probes: int = 0
-
-
-def _accumulate(inf: SourceInfo, ch: np.ndarray) -> None:
-    if ch.shape[0] == 0:
-        return
-    n_on = int(np.count_nonzero(ch["p"] > 0))
-    inf.n_events += ch.shape[0]
-    inf.n_on += n_on
-    inf.n_off += ch.shape[0] - n_on
-    t0, t1 = int(ch["t"][0]), int(ch["t"][-1]) + 1
-    inf.t_start_us = t0 if inf.t_start_us is None else min(inf.t_start_us, t0)
-    inf.t_end_us = t1 if inf.t_end_us is None else max(inf.t_end_us, t1)
 
 
 def write_raw(path: str | Path, events: np.ndarray, width: int, height: int, evt: str = "3.0",
