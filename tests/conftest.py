@@ -18,6 +18,14 @@ def real_dir() -> Path:
     return REAL_DIR
 
 
+@pytest.fixture(scope="session")
+def ros2_store():
+    """rosbags' ROS 2 typestore with the event camera messages registered (``_util.ros2_typestore``)."""
+    from _util import ros2_typestore
+
+    return ros2_typestore()
+
+
 try:  # no example database in the work tree; runs stay reproducible from their seeds
     import tempfile
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -13,7 +11,8 @@ from evperiscope.errors import InputError
 from evperiscope.events import EVENT_DTYPE, rechunk_by_time
 from evperiscope.io import codecs
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "real"
+from _util import real_path
+
 T0_US = 1_700_000_000_123_456
 
 
@@ -179,32 +178,6 @@ def test_random_bytes_decode_without_crashing():
 
 # ------------------------------------------------------------------ real payloads (read with rosbags / mcap directly)
 
-_PACKET_MSG = """std_msgs/Header header
-uint32 height
-uint32 width
-uint64 seq
-uint64 time_base
-string encoding
-bool is_bigendian
-uint8[] events
-"""
-
-
-def _real(path):
-    p = REAL / path
-    if not p.exists():
-        pytest.skip(f"real recording not found: {p} (they live outside the project)")
-    return p
-
-
-def _typestore():
-    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    ts.register(get_types_from_msg(_PACKET_MSG, "event_camera_msgs/msg/EventPacket"))
-    return ts
-
-
 def _decode_all(msgs):
     st_ = None
     out = []
@@ -216,11 +189,11 @@ def _decode_all(msgs):
     return np.concatenate(out), st_, tsum
 
 
-def test_real_evt3_db3_counts_and_reference_time_sum():
+def test_real_evt3_db3_counts_and_reference_time_sum(ros2_store):
     import sqlite3
 
-    p = _real("ros2_event_camera/test_events_1/test_events_1.db3")
-    ts = _typestore()
+    p = real_path("ros2_event_camera/test_events_1/test_events_1.db3")
+    ts = ros2_store
     con = sqlite3.connect(f"file:{p}?mode=ro", uri=True)
     rows = con.execute("select data from messages order by timestamp").fetchall()
     con.close()
@@ -237,11 +210,11 @@ def test_real_evt3_db3_counts_and_reference_time_sum():
     assert np.all(np.diff(ev["t"]) >= 0)
 
 
-def test_real_libcaer_cmp_mcap_counts_and_epoch_times():
+def test_real_libcaer_cmp_mcap_counts_and_epoch_times(ros2_store):
     from mcap.reader import make_reader
 
-    p = _real("ros2_event_camera/test_events_2/test_events_2_0.mcap")
-    ts = _typestore()
+    p = real_path("ros2_event_camera/test_events_2/test_events_2_0.mcap")
+    ts = ros2_store
     with open(p, "rb") as fh:
         msgs = [ts.deserialize_cdr(m.data, "event_camera_msgs/msg/EventPacket")
                 for _, _, m in make_reader(fh).iter_messages()]
@@ -255,12 +228,12 @@ def test_real_libcaer_cmp_mcap_counts_and_epoch_times():
     assert np.all(np.diff(ev["t"]) >= 0)
 
 
-def test_real_payloads_reencode_exactly():
+def test_real_payloads_reencode_exactly(ros2_store):
     """Our encoders reproduce real streams: decode a real bag, re-encode per packet, decode again."""
     from mcap.reader import make_reader
 
-    p = _real("ros2_event_camera/test_events_2/test_events_2_0.mcap")
-    ts = _typestore()
+    p = real_path("ros2_event_camera/test_events_2/test_events_2_0.mcap")
+    ts = ros2_store
     with open(p, "rb") as fh:
         msgs = [ts.deserialize_cdr(m.data, "event_camera_msgs/msg/EventPacket")
                 for _, _, m in make_reader(fh).iter_messages()][:30]

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rosbags.rosbag1 import Writer
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from evperiscope.cli.main import main
 from evperiscope.errors import DataWarning, InputError
@@ -17,26 +16,11 @@ from evperiscope.io.base import open_source
 from evperiscope.io.ros1 import RosbagEventSource, decode_event_array, parse_event_packet
 from evperiscope.io.ros2 import McapEventSource, McapWriter
 
-from _util import random_events, real_path
+from _util import ROS1_EVENT_MSG, random_events, real_path, ros1_typestore
 
 REAL_BAG = "ros2_event_camera/test_events_1_ros1.bag"
 REAL_DB3 = "ros2_event_camera/test_events_1/test_events_1.db3"
 W, H = 640, 480
-
-# rpg_dvs_ros's definitions (dvs_msgs/msg/Event.msg, EventArray.msg); prophesee_event_msgs has the same fields
-EVENT_MSG = "# A DVS event\nuint16 x\nuint16 y\ntime ts\nbool polarity\n"
-ARRAY_MSG = ("# This message contains an array of events\n# (0, 0) is at top-left corner of image\n#\n\n"
-             "Header header\n\nuint32 height         # image height, that is, number of rows\n"
-             "uint32 width          # image width, that is, number of columns\n\n# an array of events\n"
-             "Event[] events\n")
-
-
-def _store(pkg: str = "dvs_msgs", event_msg: str = EVENT_MSG):
-    store = get_typestore(Stores.ROS1_NOETIC)
-    types = get_types_from_msg(event_msg, f"{pkg}/msg/Event")
-    types.update(get_types_from_msg(ARRAY_MSG.replace("Event[]", f"{pkg}/Event[]"), f"{pkg}/msg/EventArray"))
-    store.register(types)
-    return store
 
 
 def _array_msg(store, pkg: str, ev: np.ndarray, seq: int = 0):
@@ -56,7 +40,7 @@ def _array_msg(store, pkg: str, ev: np.ndarray, seq: int = 0):
 def _write_bag(path: Path, packets: list[np.ndarray], pkg: str = "dvs_msgs", topic: str = "/dvs/events",
                store=None, extra=None, compression: str | None = None) -> Path:
     """A ROS 1 bag of EventArray messages written by rosbags, in the given order (record time = arrival)."""
-    store = store or _store(pkg)
+    store = store or ros1_typestore(pkg)
     w = Writer(path)
     if compression:
         w.set_compression(getattr(Writer.CompressionFormat, compression.upper()))
@@ -291,7 +275,7 @@ def test_bad_files_topics_and_definitions_are_one_line_errors(tmp_path, small_ba
     cases = [(RosbagEventSource(junk), "not a ROS 1 bag"), (RosbagEventSource(old), "version"),
              (RosbagEventSource(path, topic="/nope"), "no topic '/nope'; available topics: /dvs/events")]
     # a bag without an event topic
-    store = _store()
+    store = ros1_typestore()
     plain = tmp_path / "plain.bag"
     with Writer(plain) as w:
         conn = w.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
@@ -304,7 +288,7 @@ def test_bad_files_topics_and_definitions_are_one_line_errors(tmp_path, small_ba
     cases.append((RosbagEventSource(two), "several event topics, choose one with --topic"))
     # an Event definition whose layout we do not know (an extra field)
     odd = _write_bag(tmp_path / "odd.bag", list(rechunk_by_time(random_events(300, seed=6), 50_000)),
-                     store=_store(event_msg=EVENT_MSG + "uint8 extra\n"))
+                     store=ros1_typestore(event_msg=ROS1_EVENT_MSG + "uint8 extra\n"))
     cases.append((RosbagEventSource(odd), "differs from the known layout"))
     for src, text in cases:
         with pytest.raises(InputError) as exc:

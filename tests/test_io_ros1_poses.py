@@ -10,7 +10,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rosbags.rosbag1 import Writer
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from evperiscope.cli.main import main
 from evperiscope.errors import InputError
@@ -21,21 +20,11 @@ from evperiscope.io import ros1
 from evperiscope.io.attitude import attitude_pose_stream, attitude_poses
 from evperiscope.runtime import GT_TOPIC, read_ground_truth
 
-from _util import random_events
+from _util import random_events, ros1_typestore
 
 W, H = 640, 480
-EVENT_MSG = "uint16 x\nuint16 y\ntime ts\nbool polarity\n"
-ARRAY_MSG = "Header header\nuint32 height\nuint32 width\ndvs_msgs/Event[] events\n"
 T0_US = 1_700_000_000_000_000
 N_POSES = 40  # 100 Hz over 0.4 s
-
-
-def _store():
-    store = get_typestore(Stores.ROS1_NOETIC)
-    types = get_types_from_msg(EVENT_MSG, "dvs_msgs/msg/Event")
-    types.update(get_types_from_msg(ARRAY_MSG, "dvs_msgs/msg/EventArray"))
-    store.register(types)
-    return store
 
 
 def _rot(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -100,7 +89,7 @@ def _event_array(T, seq: int, ev: np.ndarray):
 def pose_bag(tmp_path_factory) -> tuple[Path, dict]:
     """A ROS 1 bag: /dvs/events, /odom (Odometry), /tf_pose (TransformStamped), the ground truth
     (PoseStamped on GT_TOPIC) and /chatter (String); the known poses alongside."""
-    store = _store()
+    store = ros1_typestore()
     T = store.types
     ev = random_events(3000, seed=21, t0=T0_US, span_us=400_000)
     t_ns, t_us, T_odom = _known_poses(1)

@@ -4,30 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from evperiscope.errors import InputError
 from evperiscope.events import make_events
 from evperiscope.io import cdr
 
-PKGS = ["dv_ros2_msgs", "dvs_msgs", "prophesee_event_msgs"]
-# the message texts as the drivers ship them (relative Event[] inside the package)
-EVENT_MSG = "uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nbool polarity\n"
-ARRAY_MSG = "std_msgs/Header header\nuint32 height\nuint32 width\nEvent[] events\n"
-PACKET_MSG = ("std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\nuint64 time_base\n"
-              "string encoding\nbool is_bigendian\nuint8[] events\n")
+from _util import ROS2_EVENT_PKGS
 
-
-@pytest.fixture(scope="module")
-def store():
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    types = {}
-    for pkg in PKGS:
-        types.update(get_types_from_msg(EVENT_MSG, f"{pkg}/msg/Event"))
-        types.update(get_types_from_msg(ARRAY_MSG, f"{pkg}/msg/EventArray"))
-    types.update(get_types_from_msg(PACKET_MSG, "event_camera_msgs/msg/EventPacket"))
-    ts.register(types)
-    return ts
+PKGS = list(ROS2_EVENT_PKGS)
 
 
 def _random_events(rng, n):
@@ -35,8 +19,8 @@ def _random_events(rng, n):
     return make_events(rng.integers(0, 65535, n), rng.integers(0, 65535, n), t, rng.integers(0, 2, n))
 
 
-def _rosbags_array(store, pkg, ev, width, height, frame_id, stamp_ns):
-    Ty = store.types
+def _rosbags_array(ros2_store, pkg, ev, width, height, frame_id, stamp_ns):
+    Ty = ros2_store.types
     Time, Event = Ty["builtin_interfaces/msg/Time"], Ty[f"{pkg}/msg/Event"]
     evs = [Event(x=int(e["x"]), y=int(e["y"]),
                  ts=Time(sec=int(e["t"]) // 1_000_000, nanosec=int(e["t"]) % 1_000_000 * 1000),
@@ -45,17 +29,17 @@ def _rosbags_array(store, pkg, ev, width, height, frame_id, stamp_ns):
     msg = Ty[f"{pkg}/msg/EventArray"](
         header=Ty["std_msgs/msg/Header"](stamp=Time(sec=sec, nanosec=nsec), frame_id=frame_id),
         height=height, width=width, events=evs)
-    return bytes(store.serialize_cdr(msg, f"{pkg}/msg/EventArray")), msg
+    return bytes(ros2_store.serialize_cdr(msg, f"{pkg}/msg/EventArray")), msg
 
 
 @pytest.mark.parametrize("pkg", PKGS)
 @pytest.mark.parametrize("n", [0, 1, 2, 7, 33])
 @pytest.mark.parametrize("frame_id", ["", "a", "dv", "dvs", "cam0", "event_camera_optical"])
-def test_event_array_bytes_identical_to_rosbags(store, pkg, n, frame_id):
+def test_event_array_bytes_identical_to_rosbags(ros2_store, pkg, n, frame_id):
     rng = np.random.default_rng(n * 31 + len(frame_id))
     ev = _random_events(rng, n)
     stamp_ns = 1_700_000_000_123_456_789
-    ref, _ = _rosbags_array(store, pkg, ev, 640, 480, frame_id, stamp_ns)
+    ref, _ = _rosbags_array(ros2_store, pkg, ev, 640, 480, frame_id, stamp_ns)
     mine = cdr.encode_event_array(ev, 640, 480, frame_id, stamp_ns=stamp_ns)
     assert mine == ref
     for engine in ("numba", "numpy"):
@@ -70,15 +54,15 @@ def test_event_array_bytes_identical_to_rosbags(store, pkg, n, frame_id):
     assert not buf["t"][n:].any() and not buf["x"][n:].any() and cdr.event_array_count(ref) == n
 
 
-def test_decode_matches_rosbags_deserializer_sub_microsecond(store):
+def test_decode_matches_rosbags_deserializer_sub_microsecond(ros2_store):
     """Nanoseconds below 1 us are floored, like every reader of microsecond event time."""
-    Ty = store.types
+    Ty = ros2_store.types
     Time, Event = Ty["builtin_interfaces/msg/Time"], Ty["dvs_msgs/msg/Event"]
     nsecs = [0, 999, 1000, 1999, 999_999_999]
     evs = [Event(x=i, y=2 * i, ts=Time(sec=100 + i, nanosec=ns), polarity=i % 2 == 0) for i, ns in enumerate(nsecs)]
     msg = Ty["dvs_msgs/msg/EventArray"](header=Ty["std_msgs/msg/Header"](stamp=Time(sec=1, nanosec=0), frame_id="x"),
                                         height=10, width=20, events=evs)
-    data = bytes(store.serialize_cdr(msg, "dvs_msgs/msg/EventArray"))
+    data = bytes(ros2_store.serialize_cdr(msg, "dvs_msgs/msg/EventArray"))
     for engine in ("numba", "numpy"):
         got, w, h, _ = cdr.decode_event_array(data, engine=engine)
         assert (w, h) == (20, 10)
@@ -98,7 +82,7 @@ def test_negative_and_extreme_times_round_trip():
         cdr.encode_event_array(make_events([0], [0], [2**31 * 1_000_000]), 1, 1)
 
 
-def test_truncated_event_array_is_input_error(store):
+def test_truncated_event_array_is_input_error(ros2_store):
     ev = _random_events(np.random.default_rng(1), 10)
     data = cdr.encode_event_array(ev, 640, 480)
     with pytest.raises(InputError):
@@ -110,16 +94,16 @@ def test_truncated_event_array_is_input_error(store):
 @pytest.mark.parametrize("frame_id", ["", "cam", "camera", "0293"])
 @pytest.mark.parametrize("encoding", ["evt3", "libcaer_cmp", "mono"])
 @pytest.mark.parametrize("n_bytes", [0, 1, 6, 64])
-def test_event_packet_matches_rosbags(store, frame_id, encoding, n_bytes):
+def test_event_packet_matches_rosbags(ros2_store, frame_id, encoding, n_bytes):
     rng = np.random.default_rng(n_bytes)
     payload = rng.integers(0, 256, n_bytes).astype(np.uint8)
-    Ty = store.types
+    Ty = ros2_store.types
     Time = Ty["builtin_interfaces/msg/Time"]
     msg = Ty["event_camera_msgs/msg/EventPacket"](
         header=Ty["std_msgs/msg/Header"](stamp=Time(sec=1675956550, nanosec=318916461), frame_id=frame_id),
         height=480, width=640, seq=5590, time_base=1744227144732712000, encoding=encoding, is_bigendian=False,
         events=payload)
-    ref = bytes(store.serialize_cdr(msg, "event_camera_msgs/msg/EventPacket"))
+    ref = bytes(ros2_store.serialize_cdr(msg, "event_camera_msgs/msg/EventPacket"))
     mine = cdr.encode_event_packet(payload, 640, 480, encoding, time_base=1744227144732712000, seq=5590,
                                    stamp_ns=1675956550318916461, frame_id=frame_id)
     assert mine == ref

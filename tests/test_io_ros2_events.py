@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from evperiscope.errors import DataWarning, InputError
 from evperiscope.events import EVENT_DTYPE, iter_windows, make_events, rechunk_by_time
@@ -112,52 +111,33 @@ def test_open_source_dispatch_mcap_and_directory(tmp_path):
 
 # ------------------------------------------------------------------ independent writer (rosbags)
 
-EVENT_MSG = "uint16 x\nuint16 y\nbuiltin_interfaces/Time ts\nbool polarity\n"
-ARRAY_MSG = "std_msgs/Header header\nuint32 height\nuint32 width\nEvent[] events\n"
-PACKET_MSG = ("std_msgs/Header header\nuint32 height\nuint32 width\nuint64 seq\nuint64 time_base\n"
-              "string encoding\nbool is_bigendian\nuint8[] events\n")
-
-
-@pytest.fixture(scope="module")
-def store():
-    ts = get_typestore(Stores.ROS2_HUMBLE)
-    types = {}
-    for mt in ARRAY_TYPES:
-        pkg = mt.split("/")[0]
-        types.update(get_types_from_msg(EVENT_MSG, f"{pkg}/msg/Event"))
-        types.update(get_types_from_msg(ARRAY_MSG, mt))
-    types.update(get_types_from_msg(PACKET_MSG, "event_camera_msgs/msg/EventPacket"))
-    ts.register(types)
-    return ts
-
-
-def _time(store, t_ns):
+def _time(ros2_store, t_ns):
     sec, nsec = divmod(int(t_ns), 1_000_000_000)
-    return store.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
+    return ros2_store.types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec)
 
 
-def _rosbags_array_bag(store, path: Path, plugin, msgtype, packets, topic="/dvs/events", extra_topics=()):
-    Ty = store.types
+def _rosbags_array_bag(ros2_store, path: Path, plugin, msgtype, packets, topic="/dvs/events", extra_topics=()):
+    Ty = ros2_store.types
     pkg = msgtype.split("/")[0]
     with Writer(path, version=8, storage_plugin=plugin) as w:
-        conn = w.add_connection(topic, msgtype, typestore=store)
+        conn = w.add_connection(topic, msgtype, typestore=ros2_store)
         for mt in extra_topics:
-            w.add_connection(f"/extra/{mt.split('/')[0]}", mt, typestore=store)
+            w.add_connection(f"/extra/{mt.split('/')[0]}", mt, typestore=ros2_store)
         for p in packets:
-            evs = [Ty[f"{pkg}/msg/Event"](x=int(e["x"]), y=int(e["y"]), ts=_time(store, int(e["t"]) * 1000),
+            evs = [Ty[f"{pkg}/msg/Event"](x=int(e["x"]), y=int(e["y"]), ts=_time(ros2_store, int(e["t"]) * 1000),
                                           polarity=bool(e["p"])) for e in p]
-            msg = Ty[msgtype](header=Ty["std_msgs/msg/Header"](stamp=_time(store, int(p["t"][0]) * 1000),
+            msg = Ty[msgtype](header=Ty["std_msgs/msg/Header"](stamp=_time(ros2_store, int(p["t"][0]) * 1000),
                                                                 frame_id="dvs_camera"),
                               height=H, width=W, events=evs)
-            w.write(conn, int(p["t"][-1]) * 1000, store.serialize_cdr(msg, msgtype))
+            w.write(conn, int(p["t"][-1]) * 1000, ros2_store.serialize_cdr(msg, msgtype))
 
 
 @pytest.mark.parametrize("plugin", [StoragePlugin.MCAP, StoragePlugin.SQLITE3])
 @pytest.mark.parametrize("msgtype", ARRAY_TYPES)
-def test_rosbags_written_event_arrays_decode_exactly(tmp_path, store, plugin, msgtype):
+def test_rosbags_written_event_arrays_decode_exactly(tmp_path, ros2_store, plugin, msgtype):
     ev = _events(5, 3000, span_us=60_000)
     bag = tmp_path / "bag"
-    _rosbags_array_bag(store, bag, plugin, msgtype, list(rechunk_by_time(ev, 1700)))
+    _rosbags_array_bag(ros2_store, bag, plugin, msgtype, list(rechunk_by_time(ev, 1700)))
     cls = McapEventSource if plugin == StoragePlugin.MCAP else Db3EventSource
     src = open_source(bag)
     assert isinstance(src, cls)
@@ -170,23 +150,23 @@ def _codecs():
     return pytest.importorskip("evperiscope.io.codecs", reason="io-formats' codecs not available")
 
 
-def _rosbags_packet_bag(store, path: Path, plugin, packets):
+def _rosbags_packet_bag(ros2_store, path: Path, plugin, packets):
     """packets: list of (payload bytes, time_base_ns, stamp_ns, encoding)."""
-    Ty = store.types
+    Ty = ros2_store.types
     with Writer(path, version=8, storage_plugin=plugin) as w:
-        conn = w.add_connection("/event_camera/events", "event_camera_msgs/msg/EventPacket", typestore=store)
+        conn = w.add_connection("/event_camera/events", "event_camera_msgs/msg/EventPacket", typestore=ros2_store)
         for seq, (payload, tb, stamp_ns, enc) in enumerate(packets):
             msg = Ty["event_camera_msgs/msg/EventPacket"](
-                header=Ty["std_msgs/msg/Header"](stamp=_time(store, stamp_ns), frame_id="camera"),
+                header=Ty["std_msgs/msg/Header"](stamp=_time(ros2_store, stamp_ns), frame_id="camera"),
                 height=H, width=W, seq=seq, time_base=tb, encoding=enc, is_bigendian=False,
                 events=np.frombuffer(payload, dtype=np.uint8))
-            w.write(conn, stamp_ns + 1000, store.serialize_cdr(msg, "event_camera_msgs/msg/EventPacket"))
+            w.write(conn, stamp_ns + 1000, ros2_store.serialize_cdr(msg, "event_camera_msgs/msg/EventPacket"))
 
 
 @pytest.mark.parametrize("plugin", [StoragePlugin.MCAP, StoragePlugin.SQLITE3])
 @pytest.mark.parametrize("encoding,time_base_mode", [("evt3", "zero"), ("evt3", "start"), ("libcaer_cmp", "packet"),
                                                      ("libcaer", "packet"), ("mono", "packet"), ("evt2", "start")])
-def test_rosbags_written_event_packets_decode_exactly(tmp_path, store, plugin, encoding, time_base_mode):
+def test_rosbags_written_event_packets_decode_exactly(tmp_path, ros2_store, plugin, encoding, time_base_mode):
     codecs = _codecs()
     ev = _events(6, 20_000, span_us=200_000)
     packets = []
@@ -199,7 +179,7 @@ def test_rosbags_written_event_packets_decode_exactly(tmp_path, store, plugin, e
             tb = int(p["t"][0]) * 1000
         packets.append((codecs.encode(encoding, p, tb), tb, int(p["t"][0]) * 1000, encoding))
     bag = tmp_path / "bag"
-    _rosbags_packet_bag(store, bag, plugin, packets)
+    _rosbags_packet_bag(ros2_store, bag, plugin, packets)
     src = open_source(bag)
     got = _read_all(src)
     np.testing.assert_array_equal(got, ev)

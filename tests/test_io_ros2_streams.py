@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import StoragePlugin, Writer
-from rosbags.typesys import Stores, get_typestore
 
 from evperiscope.camera import CameraModel, default_camera
 from evperiscope.errors import InputError
@@ -133,9 +132,9 @@ def test_camera_info(written):
         assert src.camera_info().model == "fisheye"
 
 
-def test_streams_from_db3_written_by_rosbags(tmp_path):
+def test_streams_from_db3_written_by_rosbags(tmp_path, ros2_store):
     """Poses, images and camera info from a sqlite3 bag that rosbags wrote with its own serializer."""
-    ts = get_typestore(Stores.ROS2_HUMBLE)
+    ts = ros2_store
     Ty = ts.types
     Time, Header = Ty["builtin_interfaces/msg/Time"], Ty["std_msgs/msg/Header"]
     bag = tmp_path / "bag"
