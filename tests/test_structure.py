@@ -27,7 +27,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/eval/mapping.py run_orchard",
         "evperiscope/pipeline.py step",
         "evperiscope/sim/simulator.py __init__",
-        "evperiscope/viz/rerun_bridge.py _on_window",
     },
     "import circles": set(),
     "layer violations": {
@@ -62,7 +61,6 @@ KNOWN: dict[str, set[str]] = {
         "evperiscope/sim/dynamics.py",
         "evperiscope/sim/sensor_model.py",
         "evperiscope/sim/simulator.py",
-        "evperiscope/viz/rerun_bridge.py",
     },
 }
 
