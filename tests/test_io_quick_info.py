@@ -169,9 +169,9 @@ def test_real_event_packet_bags_same_time_range(rel):
     assert q.exact is False and q.encoding == exact.encoding
     assert (q.t_start_us, q.t_end_us) == (exact.t_start_us, exact.t_end_us)
     assert q.extra["event_messages"] == {"test_events_1.db3": 517, "test_events_2_0.mcap": 100}[p.name]
-    # per byte of the topic (MCAP chunk index, sqlite blob lengths), not per message (that was 171,205 of
-    # 343,474 for the db3: its first and last packets are small). evt3's bytes per event vary with the
-    # scene (vectorized events, time words): 294 k here, within 20 %; the MCAP (libcaer_cmp) within 1 %
+    # per byte of the topic (MCAP chunk index, sqlite blob lengths), not per message (the db3's first and
+    # last packets are small). evt3's bytes per event vary with the scene (vectorized events, time words):
+    # the db3 within 20 %; the MCAP (libcaer_cmp) within 1 %
     assert "events per byte" in q.extra["quick"]["n_events"]
     tol = {"test_events_1.db3": 0.2, "test_events_2_0.mcap": 0.01}[p.name]
     assert abs(q.n_events - exact.n_events) <= tol * exact.n_events, (q.n_events, exact.n_events)

@@ -5,9 +5,9 @@
 and trigger sample counts in ``info().extra``. :class:`Aedat4Writer` writes an
 event-only AEDAT4 file (LZ4) with ``MonoCameraWriter``.
 
-dv-processing 2.0.4 offers no batch constructor of an ``EventStore`` from
-numpy, so the writer fills stores with ``push_back`` per event (about
-0.5 us per event, see ``evperiscope bench io``); reading is fully batched.
+dv-processing offers no batch constructor of an ``EventStore`` from numpy,
+so the writer fills stores with ``push_back`` per event (``evperiscope bench
+io`` times it); reading is fully batched.
 A truncated or corrupt AEDAT4 file is refused by dv-processing: that is one
 clear :class:`~evperiscope.errors.InputError`.
 """

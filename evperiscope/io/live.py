@@ -163,7 +163,7 @@ _DV_PACKET = np.dtype([("timestamp", "<i8"), ("x", "<i2"), ("y", "<i2"), ("polar
 
 
 def _warm_up() -> None:
-    """Run the kernel on dv's packet layout before the reader starts (loads the cache, or compiles, ~1-2 s once).
+    """Run the kernel on dv's packet layout before the reader starts (loads the cache, or compiles once).
 
     Two lengths: numba types the strided columns of a one-event packet as
     contiguous, a second specialization that must not compile mid-stream.

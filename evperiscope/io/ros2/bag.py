@@ -115,8 +115,8 @@ class _Db3File:
             q = "SELECT data FROM messages WHERE topic_id = ? ORDER BY timestamp {0}, id {0} LIMIT ?"
             head = [bytes(r[0]) for r in con.execute(q.format("ASC"), (row[0], int(k)))]
             tail = [bytes(r[0]) for r in con.execute(q.format("DESC"), (row[0], int(k)))][::-1]
-            # the topic's bytes: sqlite keeps each blob's length in its record header (no blob is read;
-            # 1.5 ms for 517 messages), so the estimate can be per byte as for MCAP, not per message
+            # the topic's bytes: sqlite keeps each blob's length in its record header (no blob is read),
+            # so the estimate can be per byte as for MCAP, not per message
             total = con.execute("SELECT SUM(LENGTH(data)) FROM messages WHERE topic_id = ?", (row[0],)).fetchone()[0]
         except sqlite3.Error:
             return None

@@ -1,9 +1,9 @@
 """One MCAP file read as a stream of records, tolerating a truncated file.
 
 mcap's stream reader walks the file (schemas, channels, chunks, a cut end);
-the message records inside each chunk are split here with ``struct``, which
-is much faster than mcap's per-field record parsing. Chunks can be
-decompressed a few ahead in threads (zstd and lz4 release the GIL).
+the message records inside each chunk are split here with ``struct`` rather
+than by mcap's per-field record parsing. Chunks can be decompressed a few
+ahead in threads (zstd and lz4 release the GIL).
 """
 
 from __future__ import annotations
