@@ -12,9 +12,8 @@ from evperiscope.events import EVENT_DTYPE, iter_windows
 from evperiscope.io import prophesee
 from evperiscope.io.aedat4 import Aedat4EventSource, write_aedat4
 from evperiscope.io.base import open_source
-from evperiscope.io.convert import RawWriter
 from evperiscope.io.hdf5 import Hdf5EventSource, Hdf5Writer, write_hdf5
-from evperiscope.io.prophesee import RawEventSource, write_raw
+from evperiscope.io.prophesee import RawEventSource, RawWriter, write_raw
 from evperiscope.io.tum import read_tum, write_tum
 
 from _util import random_events, real_path

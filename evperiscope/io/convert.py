@@ -16,8 +16,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import InputError
 from ..events import rechunk_by_time
 from ._stream import progress
@@ -25,49 +23,6 @@ from .base import open_source
 
 EVENT_OUTPUTS = {".mcap": "mcap", ".h5": "hdf5", ".hdf5": "hdf5", ".aedat4": "aedat4", ".raw": "raw"}
 POSE_OUTPUTS = {".txt", ".tum"}
-
-
-class RawWriter:
-    """Streaming Prophesee RAW (EVT 3.0) writer.
-
-    EVT 3 carries 24-bit microsecond times; times are stored relative to the
-    first event (``% evperiscope_t0_us`` in the header, which our reader adds
-    back), so any recording round-trips exactly as long as no gap between
-    events exceeds 16.7 s.
-    """
-
-    def __init__(self, path: str | Path, width: int, height: int) -> None:
-        self.path = Path(path)
-        self.width, self.height = int(width), int(height)
-        self.t0: int | None = None
-        self.n = 0
-        self._fh = None
-        self._pending = None
-
-    def __enter__(self):
-        self._fh = open(self.path, "wb")
-        return self
-
-    def write(self, events: np.ndarray) -> None:
-        from . import codecs
-
-        if events.shape[0] == 0:
-            return
-        if self.t0 is None:
-            self.t0 = int(events["t"][0])
-            lines = ["% evt 3.0", f"% format EVT3;height={self.height};width={self.width}",
-                     f"% geometry {self.width}x{self.height}", "% integrator_name EVPeriscope",
-                     f"% evperiscope_t0_us {self.t0}", "% end"]
-            self._fh.write(("\n".join(lines) + "\n").encode("latin-1"))
-        ev = events.copy()
-        ev["t"] -= self.t0
-        self._fh.write(codecs.encode_evt3(ev))
-        self.n += ev.shape[0]
-
-    def __exit__(self, *exc) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
 
 
 def _writer(kind: str, out: Path, width: int, height: int):
@@ -80,6 +35,8 @@ def _writer(kind: str, out: Path, width: int, height: int):
 
         return Aedat4Writer(out, width, height)
     if kind == "raw":
+        from .prophesee import RawWriter
+
         return RawWriter(out, width, height)
     raise AssertionError(kind)
 

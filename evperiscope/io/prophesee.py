@@ -1,4 +1,4 @@
-"""Prophesee RAW files (EVT 2.0 / EVT 3.0): streaming reader and a small writer.
+"""Prophesee RAW files (EVT 2.0 / EVT 3.0): streaming reader, a streaming EVT 3.0 writer and write_raw.
 
 A RAW file is an ASCII header of ``% key value`` lines (``% evt 3.0``,
 ``% format EVT3;height=720;width=1280``, ``% geometry 1280x720``,
@@ -353,6 +353,13 @@ def write_raw(path: str | Path, events: np.ndarray, width: int, height: int, evt
         raise InputError(f"unsupported EVT version {evt!r} (2.0 or 3.0)")
     ev = np.asarray(events, dtype=EVENT_DTYPE)
     payload = codecs.encode(enc, ev)
+    with open(path, "wb") as fh:
+        fh.write(_raw_header(enc, width, height, header))
+        fh.write(payload)
+
+
+def _raw_header(enc: str, width: int, height: int, header: dict | None = None) -> bytes:
+    """The ``%`` header of a RAW file of encoding ``enc`` (evt2 / evt3), with the extra ``header`` lines."""
     lines = [f"% evt {'2.0' if enc == 'evt2' else '3.0'}",
              f"% format {'EVT2' if enc == 'evt2' else 'EVT3'};height={int(height)};width={int(width)}",
              f"% geometry {int(width)}x{int(height)}",
@@ -360,6 +367,41 @@ def write_raw(path: str | Path, events: np.ndarray, width: int, height: int, evt
     for k, v in (header or {}).items():
         lines.append(f"% {k} {v}")
     lines.append("% end")
-    with open(path, "wb") as fh:
-        fh.write(("\n".join(lines) + "\n").encode("latin-1"))
-        fh.write(payload)
+    return ("\n".join(lines) + "\n").encode("latin-1")
+
+
+class RawWriter:
+    """Streaming Prophesee RAW (EVT 3.0) writer.
+
+    EVT 3 carries 24-bit microsecond times; times are stored relative to the
+    first event (``% evperiscope_t0_us`` in the header, which our reader adds
+    back), so any recording round-trips exactly as long as no gap between
+    events exceeds 16.7 s.
+    """
+
+    def __init__(self, path: str | Path, width: int, height: int) -> None:
+        self.path = Path(path)
+        self.width, self.height = int(width), int(height)
+        self.t0: int | None = None
+        self.n = 0
+        self._fh = None
+
+    def __enter__(self):
+        self._fh = open(self.path, "wb")
+        return self
+
+    def write(self, events: np.ndarray) -> None:
+        if events.shape[0] == 0:
+            return
+        if self.t0 is None:
+            self.t0 = int(events["t"][0])
+            self._fh.write(_raw_header("evt3", self.width, self.height, {"evperiscope_t0_us": self.t0}))
+        ev = events.copy()
+        ev["t"] -= self.t0
+        self._fh.write(codecs.encode_evt3(ev))
+        self.n += ev.shape[0]
+
+    def __exit__(self, *exc) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
