@@ -31,11 +31,16 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from ..camera import camera_rays
 from ..errors import ConfigError, InputError
 
 
 @dataclass(frozen=True)
 class MapConfig:
+    """The log-odds voxel map's resolution, sensor model and limits (separate from
+    :class:`~evperiscope.config.Config`, which configures the ``run`` loop: only the mapping experiments
+    and benchmarks build maps)."""
+
     voxel_m: float = 0.1
     logodds_hit: float = 0.85
     """Log-odds added to an endpoint voxel (p = 0.7)."""
@@ -54,7 +59,7 @@ class MapConfig:
     bundled_carving: bool = False
     """Carve each ray from its end back toward the sensor and stop where it meets space another ray of the
     same scan already carved (rays from one origin converge, so the rest of the path is shared within a
-    voxel). Several times faster; may leave a few voxels between converging rays un-carved in that scan."""
+    voxel). Cheaper than carving every ray whole; may leave a few voxels between converging rays un-carved in that scan."""
 
     def __post_init__(self) -> None:
         if not (self.voxel_m > 0 and np.isfinite(self.voxel_m)):
@@ -154,7 +159,6 @@ class VoxelMap:
     def integrate_depth(self, depth: np.ndarray, cam, T_world_cam: np.ndarray, stride: int | None = None,
                         max_range_m: float | None = None) -> IntegrationStats:
         """Integrate a depth image (metres along the optical axis, NaN/<=0 = no return)."""
-        from ..sim.world import camera_rays  # pure numpy helper, no simulator state
 
         depth = np.asarray(depth)
         if depth.shape != (cam.height, cam.width):
@@ -204,7 +208,6 @@ def depth_points(depth: np.ndarray, cam, T_world_cam: np.ndarray, stride: int = 
 
     The same points :meth:`VoxelMap.integrate_depth` integrates (for point-cloud maps without carving).
     """
-    from ..sim.world import camera_rays  # pure numpy helper, no simulator state
 
     depth = np.asarray(depth)
     if depth.shape != (cam.height, cam.width):
