@@ -18,23 +18,10 @@ from structure import report
 ROOT = Path(__file__).resolve().parents[1] / "evperiscope"
 
 KNOWN: dict[str, set[str]] = {
-    "functions over the line limit": {
-        "evperiscope/bench/io.py run",
-        "evperiscope/io/ros2.py messages",
-    },
-    "import circles": {
-        "evperiscope.io.base <-> evperiscope.io.live",
-    },
-    "layer violations": {
-        "evperiscope.bench.io declares command-line arguments (argparse only in cli/)",
-        "evperiscope.estimation.attitude imports evperiscope.io.ros1 (estimation -> io)",
-        "evperiscope.estimation.attitude imports evperiscope.io.ros2 (estimation -> io)",
-    },
-    "modules over the line limit": {
-        "evperiscope/io/codecs.py",
-        "evperiscope/io/ros1.py",
-        "evperiscope/io/ros2.py",
-    },
+    "functions over the line limit": set(),
+    "import circles": set(),
+    "layer violations": set(),
+    "modules over the line limit": set(),
 }
 
 
