@@ -53,6 +53,7 @@ def _rot_of(q0, q1, q2, q3, R):
 
 @njit(cache=True)
 def _quat_of_rot(R):
+    # geometry.quat_xyzw_from_rot for the compiled attitude loop: scalars, w first, sign left to the caller
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     if tr > 0:
         s = math.sqrt(tr + 1.0) * 2
