@@ -129,6 +129,7 @@ def _scatter(acc, cand, old, ev, evb, t0, lut, base, lki, lkw, use_tab, width, h
     return nc
 
 
+# a second compiled scatter, not a flag on _scatter: it groups events per raw pixel, a different loop
 @njit(cache=True, nogil=True, inline="never")
 def _scatter_raw(acc, cand, old, rrf, rri, rrw, rlist, ev, evb, t0, lut, base, width, height, prefetch):
     """:func:`_scatter` for dense windows (many events per pixel).

@@ -146,6 +146,7 @@ def _scan_slow(S0, S1, a, b, ticks, lref, con, coff, t_ready, refr, stamp, wid, 
     return n
 
 
+# the sparse twin of _scan_slow, kept apart so the dense scan has no index indirection
 @njit(cache=True)
 def _scan_list(idx, S0, S1, a, b, ticks, lref, con, coff, t_ready, refr, stamp, wid, o_i, o_t, o_p, cap, leak):
     n = 0

@@ -16,6 +16,7 @@ from .state import (_S_BASE, _S_COL, _S_HIGH, _S_LOW, _S_OOB, _S_POL, CodecState
 _LC_TIME_HIGH, _LC_TIME_LOW, _LC_ADDR_X, _LC_ADDR_Y, _LC_VECT_BASE_Y, _LC_VECT_8 = 0, 1, 2, 3, 4, 5
 
 
+# compiled per encoding like the EVT kernels (other word codes): a shared loop would branch per word
 @njit(cache=True)
 def _cmp_count(w):
     n = 0
