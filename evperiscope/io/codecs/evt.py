@@ -220,7 +220,7 @@ def encode_evt3(events: np.ndarray, time_base_ns: int = 0) -> bytes:
 _E2_CD_OFF, _E2_CD_ON, _E2_TIME_HIGH, _E2_EXT_TRIGGER = 0x0, 0x1, 0x8, 0xA
 
 
-# EVT 2 has its own compiled loop beside EVT 3's: other word layout, no vectors, one branch less per word
+# EVT 2 has its own compiled loop beside EVT 3's: another word layout, no vector words
 @njit(cache=True)
 def _evt2_kernel(w, width, height, tb_us, s, out, tout):
     high = s[_S_HIGH]
