@@ -131,11 +131,14 @@ def compare(a: Path, b: Path) -> list[str]:
 
 SPEED_FIGURES = {
     ("pipeline", "1 Mev/s total ms"): ("1", "ours", "total", "median_ms"),
+    ("pipeline", "1 Mev/s cpu ms"): ("1", "ours", "cpu", "median_ms"),
     ("pipeline", "20 Mev/s total ms"): ("20", "ours", "total", "median_ms"),
     ("pipeline", "20 Mev/s cpu ms"): ("20", "ours", "cpu", "median_ms"),
     ("viz", "pipeline alone s"): ("pipeline_s",),
-    ("viz", "full-rate logging s"): ("full_rate_s",),
     ("viz", "decimated logging s"): ("decimated_s",),
+    ("viz", "pipeline cpu ms"): ("cpu_ms_per_window", "base"),
+    ("viz", "full-rate cpu ms"): ("cpu_ms_per_window", "full"),
+    ("viz", "decimated cpu ms"): ("cpu_ms_per_window", "dec"),
 }
 BENCH_ARGS = {"pipeline": ["--windows", "100", "--rates", "1", "20", "--no-baseline"],
               "viz": ["--duration", "1", "--map-frames", "0"]}
