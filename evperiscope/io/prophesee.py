@@ -344,14 +344,30 @@ class _ProbePlan:
 
 def write_raw(path: str | Path, events: np.ndarray, width: int, height: int, evt: str = "3.0",
               header: dict[str, str] | None = None) -> None:
-    """Write events (time-sorted, t_us >= 0) as a Prophesee RAW file (EVT 2.0 or 3.0).
+    """Write time-sorted events as a Prophesee RAW file (EVT 2.0 or 3.0).
 
+    Any times (negative, epoch) read back exactly: EVT 3 stores them from the start
+    of the 2^24 us counter period holding the first event and writes every counter
+    rollover (any gap); EVT 2 stores them as they are when they fit its 34-bit
+    counter, else from the first event, and refuses a span over 2^34 us (4.8 h).
+    A time offset not 0 is recorded as ``% evperiscope_t0_us``, which our reader adds back.
     Meant for tests and small exports: the whole array is encoded at once.
     """
     enc = {"2.0": "evt2", "2": "evt2", "3.0": "evt3", "3": "evt3"}.get(str(evt))
     if enc is None:
         raise InputError(f"unsupported EVT version {evt!r} (2.0 or 3.0)")
     ev = np.asarray(events, dtype=EVENT_DTYPE)
+    header = dict(header or {})
+    if ev.shape[0]:
+        t_first, t_last = int(ev["t"][0]), int(ev["t"][-1])
+        if enc == "evt3":
+            t0 = t_first >> 24 << 24  # keeps the sensor clock's phase
+        else:
+            t0 = 0 if 0 <= t_first and t_last < 1 << 34 else t_first
+        if t0:
+            ev = ev.copy()
+            ev["t"] -= t0
+            header["evperiscope_t0_us"] = str(t0)
     payload = codecs.encode(enc, ev)
     with open(path, "wb") as fh:
         fh.write(_raw_header(enc, width, height, header))
@@ -373,10 +389,10 @@ def _raw_header(enc: str, width: int, height: int, header: dict | None = None) -
 class RawWriter:
     """Streaming Prophesee RAW (EVT 3.0) writer.
 
-    EVT 3 carries 24-bit microsecond times; times are stored relative to the
-    first event (``% evperiscope_t0_us`` in the header, which our reader adds
-    back), so any recording round-trips exactly as long as no gap between
-    events exceeds 16.7 s.
+    Times are stored relative to the first event (``% evperiscope_t0_us`` in the
+    header, which our reader adds back); every rollover of the 24-bit microsecond
+    counter is written, also between two ``write`` calls, so any gap reads back
+    exactly. Events must be time-sorted across calls (InputError otherwise).
     """
 
     def __init__(self, path: str | Path, width: int, height: int) -> None:
@@ -385,6 +401,7 @@ class RawWriter:
         self.t0: int | None = None
         self.n = 0
         self._fh = None
+        self._last_us: int | None = None  # sensor time of the last event written
 
     def __enter__(self):
         self._fh = open(self.path, "wb")
@@ -398,7 +415,11 @@ class RawWriter:
             self._fh.write(_raw_header("evt3", self.width, self.height, {"evperiscope_t0_us": self.t0}))
         ev = events.copy()
         ev["t"] -= self.t0
-        self._fh.write(codecs.encode_evt3(ev))
+        if self._last_us is not None and int(ev["t"][0]) < self._last_us:
+            raise InputError(f"RAW writer needs time-sorted events: t = {int(events['t'][0])} us comes after "
+                             f"{self._last_us + self.t0} us")
+        self._fh.write(codecs.encode_evt3(ev, prev_sensor_us=self._last_us))
+        self._last_us = int(ev["t"][-1])
         self.n += ev.shape[0]
 
     def __exit__(self, *exc) -> None:

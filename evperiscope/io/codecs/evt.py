@@ -143,26 +143,56 @@ def decode_evt3(buf, width, height, state: CodecState | None = None, time_base_n
     return out[:k], state
 
 
-@njit(cache=True)
-def _evt3_encode_kernel(x, y, t, p, out):
-    """EVT 3 words for time-sorted events (t = sensor us >= 0). Returns the word count.
+_E3_SLOTS = 1 << 12  # time-high slots per period of the 24-bit clock (4096 us each)
+_E3_LOOP_DROP = _E3_SLOTS - 11  # Metavision counts a rollover when TIME_HIGH drops by this many slots or more
+MAX_EVT3_ROLLOVERS = 1 << 20  # rollovers one payload may cross (about 203 days): 2 words each
 
-    Emits TIME_HIGH + TIME_LOW first, then TIME_HIGH / TIME_LOW / ADDR_Y when they
-    change, and groups runs of same (t, y, p) within 12 columns into VECT_BASE_X +
-    VECT_12 words (single events use ADDR_X)."""
+
+@njit(cache=True)
+def _evt3_time_high(last_high, hi, out, k):
+    """Emit the TIME_HIGH words that take a decoder from absolute slot ``last_high`` to ``hi``.
+
+    Slots are ``t_us >> 12`` without wrapping. Each rollover of the 24-bit clock is written as
+    TIME_HIGH 0xFFF then 0x000 (a drop every decoder counts as one rollover), unless a single
+    rollover already drops by ``_E3_LOOP_DROP`` slots. ``last_high`` < 0: a fresh stream."""
+    target = hi & 0xFFF
+    if last_high >= 0:
+        loops = (hi >> 12) - (last_high >> 12)
+        if loops > 0 and not (loops == 1 and (last_high & 0xFFF) - target >= _E3_LOOP_DROP):
+            slot = last_high & 0xFFF
+            for _ in range(loops):
+                if slot != 0xFFF:
+                    out[k] = (_E3_TIME_HIGH << 12) | 0xFFF
+                    k += 1
+                out[k] = _E3_TIME_HIGH << 12
+                k += 1
+                slot = 0
+            if target == 0:
+                return k
+    out[k] = (_E3_TIME_HIGH << 12) | target
+    return k + 1
+
+
+@njit(cache=True)
+def _evt3_encode_kernel(x, y, t, p, prev_high, out):
+    """EVT 3 words for time-sorted events (t = sensor us >= 0, not wrapped). Returns the word count.
+
+    Emits TIME_HIGH + TIME_LOW first, then TIME_HIGH (with the rollover words of
+    :func:`_evt3_time_high`) / TIME_LOW / ADDR_Y when they change, and groups runs of
+    same (t, y, p) within 12 columns into VECT_BASE_X + VECT_12 words (single events
+    use ADDR_X). ``prev_high``: the decoder's slot before this payload, or -1."""
     n = x.shape[0]
     k = 0
-    last_high = -1
+    last_high = prev_high
     last_low = -1
     last_y = -1
     i = 0
     while i < n:
         ti = t[i]
-        hi = (ti >> 12) & 0xFFF
+        hi = ti >> 12
         lo = ti & 0xFFF
         if hi != last_high or last_low == -1:
-            out[k] = (_E3_TIME_HIGH << 12) | hi
-            k += 1
+            k = _evt3_time_high(last_high, hi, out, k)
             last_high = hi
             last_low = -1
         if lo != last_low:
@@ -194,24 +224,37 @@ def _evt3_encode_kernel(x, y, t, p, out):
     return k
 
 
-def encode_evt3(events: np.ndarray, time_base_ns: int = 0) -> bytes:
-    """EVT 3.0 payload of time-sorted events (sensor time = t - time_base, mod 2^24 us).
+def encode_evt3(events: np.ndarray, time_base_ns: int = 0, prev_sensor_us: int | None = None) -> bytes:
+    """EVT 3.0 payload of time-sorted events (sensor time = t - time_base, in us).
 
-    Consecutive payloads decode continuously with one carried state as long as
-    no gap between packets exceeds the 16.7 s rollover of the 24-bit counter.
-    Use one constant ``time_base_ns`` for the whole stream (drivers send 0; a
-    multiple of 2^24 us restores epoch times exactly), because the decoder
-    extends the sensor clock across packets instead of restarting it.
+    A fresh stream (``prev_sensor_us`` None) starts at the first event's time modulo
+    the 2^24 us period of the counter; every rollover after it is written out (two
+    TIME_HIGH words each), so any gap between events decodes exactly. To continue a
+    stream in a new payload, pass the sensor time of the previous payload's last
+    event as ``prev_sensor_us``: a decoder carrying its state then crosses the gap
+    exactly too. Use one constant ``time_base_ns`` for the whole stream (drivers
+    send 0; a multiple of 2^24 us restores epoch times exactly).
     """
     _check_sorted(events, "evt3")
     if events.shape[0] == 0:
         return b""
-    t = _sensor_time(events, time_base_ns) & ((1 << 24) - 1)
+    t = _sensor_time(events, time_base_ns)
     if int(events["x"].max()) >= 2048 or int(events["y"].max()) >= 2048:
         raise InputError("evt3 addresses are 11 bits (x, y < 2048)")
-    out = np.empty(events.shape[0] * 4 + 2, dtype="<u2")
+    start = int(t[0]) if prev_sensor_us is None else int(prev_sensor_us)
+    if start > int(t[0]):
+        raise InputError(f"evt3 encoder needs time-sorted events: the payload starts at sensor time {int(t[0])} us, "
+                         f"before the previous payload's last event ({start} us)")
+    period0 = start >> 24
+    rollovers = (int(t[-1]) >> 24) - period0
+    if rollovers > MAX_EVT3_ROLLOVERS:
+        raise InputError(f"evt3: a time span of {(int(t[-1]) - start) / 3.6e9:.0f} h cannot be written "
+                         f"(over {MAX_EVT3_ROLLOVERS} rollovers of the 24-bit microsecond clock)")
+    t = t - (period0 << 24)
+    prev_high = -1 if prev_sensor_us is None else (start - (period0 << 24)) >> 12
+    out = np.empty(events.shape[0] * 4 + 2 * rollovers + 2, dtype="<u2")
     k = _evt3_encode_kernel(events["x"].astype(np.int64), events["y"].astype(np.int64), t,
-                            (events["p"] > 0).astype(np.int64), out)
+                            (events["p"] > 0).astype(np.int64), np.int64(prev_high), out)
     return out[:k].tobytes()
 
 
@@ -296,7 +339,8 @@ def encode_evt2(events: np.ndarray, time_base_ns: int = 0) -> bytes:
         return b""
     t = _sensor_time(events, time_base_ns)
     if t.max() >= (1 << 34):
-        raise InputError("evt2 times are 34-bit microseconds")
+        raise InputError(f"evt2 sensor times are 34-bit microseconds (under {1 << 34} us, 4.8 h), "
+                         f"got {int(t.max())} us")
     if int(events["x"].max()) >= 2048 or int(events["y"].max()) >= 2048:
         raise InputError("evt2 addresses are 11 bits (x, y < 2048)")
     high = t >> 6

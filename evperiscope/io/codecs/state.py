@@ -93,11 +93,24 @@ def _dims(width, height) -> tuple[int, int]:
     return (w if w > 0 else 1 << 16), (h if h > 0 else 1 << 16)
 
 
+_MAX_NS_US = (2**63 - 1) // 1000  # event times (us) whose nanoseconds fit int64
+
+
 def _sensor_time(ev: np.ndarray, time_base_ns: int, step_ns: int = 1000) -> np.ndarray:
-    t = ev["t"].astype(np.int64) * 1000 - int(time_base_ns)
-    if t.shape[0] and t.min() < 0:
+    """Event times minus the time base, in units of ``step_ns``; InputError when not representable."""
+    t = ev["t"].astype(np.int64)
+    if t.shape[0] == 0:
+        return t
+    tb = int(time_base_ns)
+    if step_ns == 1000 and tb % 1000 == 0:
+        t = t - tb // 1000  # whole microseconds: no nanosecond overflow
+    else:
+        if max(abs(int(t.min())), abs(int(t.max()))) > _MAX_NS_US:
+            raise InputError(f"event times beyond +-{_MAX_NS_US} us cannot be encoded in nanoseconds")
+        t = (t * 1000 - tb) // step_ns
+    if t.min() < 0:
         raise InputError("events before the packet's time base cannot be encoded")
-    return t // step_ns
+    return t
 
 
 def _check_sorted(ev: np.ndarray, what: str) -> None:
