@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from evperiscope.cli.main import main
 from evperiscope.errors import InputError
 from evperiscope.events import EVENT_DTYPE
 from evperiscope.io import codecs
+from evperiscope.io.hdf5 import write_hdf5
 from evperiscope.io.prophesee import RawEventSource, RawWriter, write_raw
 
 from _util import random_events
@@ -104,3 +106,42 @@ def test_raw_beyond_the_format_limits_is_refused(tmp_path):
         with pytest.raises(InputError, match="time-sorted"):
             w.write(ev[:1])
 
+
+# ------------------------------------------------------------------ negative times through `convert`
+
+def _negative_h5(tmp_path):
+    ev = random_events(200, 3, 64, 48, t0=-5_000, span_us=10_000)
+    p = tmp_path / "neg.h5"
+    write_hdf5(p, ev, 64, 48)
+    return p, ev
+
+
+@pytest.mark.parametrize("ext,needle", [("mcap", "negative"), ("aedat4", "negative")])
+def test_convert_negative_times_one_error_line(tmp_path, capsys, ext, needle):
+    src, _ = _negative_h5(tmp_path)
+    out = tmp_path / f"o.{ext}"
+    rc = main(["convert", str(src), str(out)])
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert rc != 0 and len(lines) == 1 and lines[0].startswith("evperiscope convert: error: "), err
+    assert needle in lines[0] and not out.exists()
+
+
+def test_convert_negative_times_to_raw_round_trips(tmp_path, capsys):
+    src, ev = _negative_h5(tmp_path)
+    out = tmp_path / "o.raw"
+    assert main(["convert", str(src), str(out)]) == 0, capsys.readouterr().err
+    np.testing.assert_array_equal(_read(out), ev)
+
+
+def test_mcap_writer_refuses_times_a_stamp_cannot_hold(tmp_path):
+    from evperiscope.io.ros2 import McapWriter
+
+    ev = random_events(10, 4, 64, 48, t0=2**31 * 1_000_000, span_us=100)  # past int32 seconds
+    with McapWriter(tmp_path / "a.mcap") as w:
+        with pytest.raises(InputError, match="int32 seconds"):
+            w.write_events("/dvs/events", ev, 64, 48)
+        with pytest.raises(InputError, match="int32 seconds"):
+            w.write_pose("/pose", 2**31 * 1_000_000, np.eye(4), "world")
+        with pytest.raises(InputError, match="negative"):
+            w.write_pose("/pose", -1, np.eye(4), "world")

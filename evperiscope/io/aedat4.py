@@ -368,6 +368,8 @@ class Aedat4Writer:
         t = events["t"]
         if (n > 1 and np.any(t[1:] < t[:-1])) or (self._last_t is not None and t[0] < self._last_t):
             raise InputError("AEDAT4 needs time-sorted events")
+        if int(t[0]) < 0:
+            raise InputError(f"AEDAT4 cannot hold negative times (an event at t = {int(t[0])} us)")
         from collections import deque
 
         dv = _dv()

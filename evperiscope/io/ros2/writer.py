@@ -17,6 +17,19 @@ from .messages import EVENT_ARRAY_TYPES, EVENT_PACKET_TYPE, normalize_type, sche
 from .streams import _IMAGE_ENCODINGS
 
 
+_MAX_STAMP_NS = 2**31 * 1_000_000_000  # builtin_interfaces/Time holds int32 seconds
+
+
+def _checked_ns(t_ns: int, topic: str) -> int:
+    """``t_ns`` when an MCAP log time (unsigned) and a header stamp (int32 seconds) can hold it."""
+    t_ns = int(t_ns)
+    if not 0 <= t_ns < _MAX_STAMP_NS:
+        why = "negative" if t_ns < 0 else f"at or after {_MAX_STAMP_NS // 1000} us (int32 seconds of a ROS 2 Time)"
+        raise InputError(f"cannot write {topic} at t = {t_ns // 1000} us into MCAP: time is {why}; "
+                         "MCAP log times are unsigned nanoseconds")
+    return t_ns
+
+
 def _time_fields(t_ns: int) -> tuple[int, int]:
     sec, nsec = divmod(int(t_ns), 1_000_000_000)
     return int(sec), int(nsec)
@@ -26,7 +39,8 @@ class McapWriter:
     """Write a ROS 2 MCAP bag (``ros2msg`` schemas, CDR). Use as a context manager.
 
     Message log times are the header stamps (``t_us``; for events
-    ``stamp_us``, default the packet's first event time).
+    ``stamp_us``, default the packet's first event time). A time MCAP cannot
+    hold (negative, or past the int32 seconds of a ROS 2 stamp) is an InputError.
     """
 
     def __init__(self, path: str | Path, compression: str = "zstd", chunk_size: int = 1 << 20) -> None:
@@ -75,7 +89,8 @@ class McapWriter:
         return cid
 
     def write_raw(self, topic: str, msgtype: str, data: bytes, t_ns: int) -> None:
-        """One already serialised CDR message."""
+        """One already serialised CDR message (``t_ns``: its log and publish time)."""
+        t_ns = _checked_ns(t_ns, topic)
         cid = self._channel(topic, msgtype)
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
@@ -83,6 +98,7 @@ class McapWriter:
                             sequence=seq)
 
     def _write_obj(self, topic: str, msgtype: str, msg, t_ns: int) -> None:
+        _checked_ns(t_ns, topic)  # before serialising: the header stamp holds int32 seconds
         self.write_raw(topic, msgtype, bytes(self._store.serialize_cdr(msg, msgtype)), t_ns)
 
     def _header(self, t_ns: int, frame_id: str):
