@@ -45,16 +45,25 @@ What goes over the wire (common.xml definitions):
   (``time_boot_ms`` going back more than 1 s) restarts the estimate. Angles
   that are not finite, and messages that do not parse, are ignored.
 
+- **Peer lock**: the link sends nothing until the first ``HEARTBEAT`` of an
+  autopilot (``autopilot`` not MAV_AUTOPILOT_INVALID, ``type`` not GCS); it then
+  locks onto that message's system / component id and, over UDP, its source
+  address (:attr:`MavlinkLink.peer`). Setpoints and commands go to that address
+  only; datagrams from any other address and messages from any other system /
+  component are dropped (counted in :attr:`MavlinkLink.n_ignored`).
+
 By default the link listens on ``udpin:127.0.0.1:14540`` (the port PX4 SITL
-sends its offboard-API stream to), bound to loopback only; it answers the
-address the vehicle's heartbeats come from.
+sends its offboard-API stream to), bound to loopback only; a ``udpout`` URL to a
+loopback address is bound to 127.0.0.1 too (:func:`pin_udp_client`).
 """
 
 from __future__ import annotations
 
+import ipaddress
 import math
 import os
 import select
+import socket
 import threading
 import time
 from collections import deque
@@ -100,6 +109,28 @@ def _host_clock_us() -> int:
 
 class LinkError(EVPeriscopeError):
     """The MAVLink vehicle cannot be reached or refused a command."""
+
+
+def pin_udp_client(conn) -> None:
+    """Bind a ``udpout`` connection to 127.0.0.1 when its peer is on loopback, and connect it to the peer.
+
+    Unbound, the kernel would bind it to 0.0.0.0 at the first send; connected, it hears its peer
+    only (the kernel drops datagrams from any other address). Other connections are left as they are.
+    """
+    if not isinstance(conn, mavutil.mavudp) or conn.udp_server or conn.broadcast:
+        return
+    host, port = conn.destination_addr
+    addr = (socket.gethostbyname(host), int(port))
+    if ipaddress.ip_address(addr[0]).is_loopback:
+        conn.port.bind(("127.0.0.1", 0))
+    conn.port.connect(addr)
+    conn.destination_addr = addr
+
+
+def is_autopilot_heartbeat(msg) -> bool:
+    """A ``HEARTBEAT`` of a flight controller (not of a ground station or an onboard computer)."""
+    return (msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink2.MAV_AUTOPILOT_INVALID
+            and msg.type != mavlink2.MAV_TYPE_GCS)
 
 
 def px4_custom_mode(name: str) -> int:
@@ -176,8 +207,14 @@ class MavlinkLink:
         try:
             self.conn = mavutil.mavlink_connection(url, source_system=source_system,
                                                    source_component=source_component, dialect="common")
+            pin_udp_client(self.conn)
         except (OSError, ValueError) as exc:
             raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
+        self._udp = isinstance(self.conn, mavutil.mavudp)
+        if self._udp and self.conn.udp_server:
+            self.conn.clients.clear()  # nobody hears the link before the lock
+        self.peer: tuple | None = None  # (source address or None, system id, component id) once locked
+        self.n_ignored = 0  # datagrams and messages dropped: not from the locked autopilot
         self._t0 = time.monotonic()
         self._setpoint = VelocityCommand.hover_at(0)
         self._stamp_ms = 0
@@ -204,14 +241,11 @@ class MavlinkLink:
         self.failed: list[str] = []
         self._stop = threading.Event()
         self._closed = False
-        hb = self.conn.wait_heartbeat(timeout=wait_heartbeat_s) if wait_heartbeat_s > 0 else None
-        if wait_heartbeat_s > 0 and hb is None:
+        self.target_system = 1
+        self.target_component = 1
+        if wait_heartbeat_s > 0 and not self._wait_lock(wait_heartbeat_s):
             self.conn.close()
-            raise LinkError(f"no MAVLink heartbeat on {url} within {wait_heartbeat_s:g} s")
-        if hb is not None:
-            self._on_message(hb)
-        self.target_system = self.conn.target_system or 1
-        self.target_component = self.conn.target_component or 1
+            raise LinkError(f"no MAVLink heartbeat from an autopilot on {url} within {wait_heartbeat_s:g} s")
         self._thread = threading.Thread(target=self._loop, name="mavlink-link", daemon=True)
         self._thread.start()
 
@@ -334,6 +368,71 @@ class MavlinkLink:
         self._command_long(cmd, params, 0)
         return True
 
+    def _wait_lock(self, timeout_s: float) -> bool:
+        """Receive until an autopilot's heartbeat locks the link (True) or ``timeout_s`` passes (False)."""
+        deadline = time.monotonic() + timeout_s
+        while self.peer is None:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return False
+            self._wait_readable(min(left, 0.05))
+            self._receive()
+        return True
+
+    def _wait_readable(self, timeout_s: float) -> None:
+        try:
+            select.select([self.conn.port.fileno()], [], [], timeout_s)
+        except (AttributeError, OSError, ValueError):
+            time.sleep(timeout_s)
+
+    def _receive(self) -> None:
+        """Handle everything waiting: over UDP datagram by datagram, each from a known source address."""
+        if not self._udp:
+            while True:
+                try:
+                    msg = self.conn.recv_match(blocking=False)
+                except (OSError, ValueError):
+                    return
+                if msg is None:
+                    return
+                self._accept(msg, None)
+        while True:
+            try:
+                data, addr = self.conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)
+            except OSError:  # drained (EAGAIN), or an ICMP refusal / socket error: next round
+                return
+            if self.peer is not None and addr != self.peer[0]:
+                self.n_ignored += 1
+                continue
+            parser = mavlink2.MAVLink(None)  # a datagram holds whole messages: no bytes carried to the next
+            parser.robust_parsing = True
+            try:
+                msgs = parser.parse_buffer(data) or []
+            except (mavlink2.MAVError, ValueError, IndexError, TypeError):
+                self.n_ignored += 1
+                continue
+            for msg in msgs:
+                self._accept(msg, addr)
+
+    def _accept(self, msg, addr) -> None:
+        """Lock onto the first autopilot heartbeat; afterwards pass on only that system / component's messages."""
+        if msg.get_type() in ("BAD_DATA", "UNKNOWN"):
+            self.n_ignored += 1
+            return
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if self.peer is None:
+            if not is_autopilot_heartbeat(msg):
+                self.n_ignored += 1
+                return
+            self.peer = (addr, *src)
+            self.target_system, self.target_component = src
+            if self._udp and self.conn.udp_server:
+                self.conn.clients.add(addr)
+        elif src != self.peer[1:]:
+            self.n_ignored += 1
+            return
+        self._on_message(msg)
+
     def _on_message(self, msg) -> None:
         t = msg.get_type()
         if t == "HEARTBEAT":
@@ -402,14 +501,9 @@ class MavlinkLink:
             with self._lock:
                 if self._closed:
                     break
-                while True:
-                    try:
-                        msg = self.conn.recv_match(blocking=False)
-                    except (OSError, ValueError):
-                        msg = None
-                    if msg is None:
-                        break
-                    self._on_message(msg)
+                self._receive()
+                if self.peer is None:
+                    continue  # nothing goes out before an autopilot is locked onto
                 now = time.monotonic()
                 inf = self._inflight
                 if inf is not None and now - inf["sent"] > self.ack_timeout_s:

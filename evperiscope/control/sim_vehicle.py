@@ -30,9 +30,10 @@ can be flown over the same link a real UAV uses:
 
 It does not step the simulation itself: the closed loop calls :meth:`poll`,
 passes :meth:`command_for_sim` to ``Simulator.step`` and reports the new
-state back with :meth:`update_state`. It binds nothing: it sends to the
-link's loopback address (``udpout:127.0.0.1:14540`` by default), as PX4 SITL
-does, and the link answers to where the heartbeats came from.
+state back with :meth:`update_state`. It sends to the link's loopback
+address (``udpout:127.0.0.1:14540`` by default), as PX4 SITL does, from a
+socket bound to 127.0.0.1 (an ephemeral port) and connected to the link, so it
+hears the link only; the link answers to where the heartbeats came from.
 """
 
 from __future__ import annotations
@@ -44,7 +45,7 @@ from collections import deque
 
 import numpy as np
 
-from .mavlink_link import MODE_CODES, command_from_setpoint, mavlink2, mavutil, px4_custom_mode
+from .mavlink_link import MODE_CODES, command_from_setpoint, mavlink2, mavutil, pin_udp_client, px4_custom_mode
 from ..geometry import euler_zyx_from_rot
 from ..messages import VehicleAction, VelocityCommand
 
@@ -77,6 +78,7 @@ class SimVehicle:
         angle); ``seed``: its RNG; ``boot_t_us``: simulated time (us) of ``time_boot_ms = 0``."""
         self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
                                                dialect="common")
+        pin_udp_client(self.conn)
         self.takeoff_altitude_m = float(takeoff_altitude_m)
         self.offboard_timeout_s = offboard_timeout_s
         self.heartbeat_period_s = 1.0 / heartbeat_hz
