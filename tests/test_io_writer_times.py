@@ -81,6 +81,23 @@ def test_evt3_rollovers_decode_with_the_strict_rule_too():
     np.testing.assert_array_equal(got, ev)
 
 
+def test_evt3_random_gaps_near_period_multiples_decode_both_ways():
+    rng = np.random.default_rng(5)
+    n = 400
+    k = rng.integers(0, 4, n)  # whole periods per gap
+    jitter = rng.choice([0, 1, 4095, 4096, 4097, 40_000, P24 - 4096 * 11, P24 - 1], n) * rng.integers(0, 2, n)
+    gaps = k * P24 + jitter + rng.integers(0, 3, n)
+    ev = np.zeros(n, EVENT_DTYPE)
+    ev["t"] = np.cumsum(gaps) + int(rng.integers(0, P24))
+    ev["t"] += np.arange(n)  # strictly increasing: one ADDR_X word per event
+    ev["t"] -= int(ev["t"][0]) >> 24 << 24  # a fresh stream starts in the counter's first period
+    ev["x"] = rng.integers(0, 640, n)
+    words = np.frombuffer(codecs.encode_evt3(ev), dtype="<u2")
+    assert _metavision_times(words) == ev["t"].tolist()
+    got, _ = codecs.decode_evt3(words.tobytes(), 640, 480)
+    np.testing.assert_array_equal(got["t"], ev["t"])
+
+
 def test_evt3_payloads_continue_across_a_gap():
     ev = np.zeros(2, EVENT_DTYPE)
     ev["t"] = [P24 - 10, 5 * P24 + 99]
