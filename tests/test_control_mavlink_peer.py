@@ -63,6 +63,13 @@ def test_every_socket_is_on_loopback():
         ours = {link.conn.port.getsockname(), veh.conn.port.getsockname()}
         udp = [c for c in psutil.Process(os.getpid()).net_connections(kind="udp") if tuple(c.laddr) in ours]
         assert len(udp) == 2 and all(c.laddr.ip == "127.0.0.1" for c in udp)
+        thief = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # SO_REUSEADDR cannot share the link's port
+        thief.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            with pytest.raises(OSError):
+                thief.bind(link.conn.port.getsockname())
+        finally:
+            thief.close()
     finally:
         link.close()
         veh.close()

@@ -54,7 +54,8 @@ What goes over the wire (common.xml definitions):
 
 By default the link listens on ``udpin:127.0.0.1:14540`` (the port PX4 SITL
 sends its offboard-API stream to), bound to loopback only; a ``udpout`` URL to a
-loopback address is bound to 127.0.0.1 too (:func:`pin_udp_client`).
+loopback address is bound to 127.0.0.1 too, and no other socket can share the
+link's address (:func:`pin_udp_socket`).
 """
 
 from __future__ import annotations
@@ -111,13 +112,18 @@ class LinkError(EVPeriscopeError):
     """The MAVLink vehicle cannot be reached or refused a command."""
 
 
-def pin_udp_client(conn) -> None:
-    """Bind a ``udpout`` connection to 127.0.0.1 when its peer is on loopback, and connect it to the peer.
+def pin_udp_socket(conn) -> None:
+    """Keep a UDP connection's socket to its own address and peer; other connections are left as they are.
 
-    Unbound, the kernel would bind it to 0.0.0.0 at the first send; connected, it hears its peer
-    only (the kernel drops datagrams from any other address). Other connections are left as they are.
+    ``udpin``: SO_REUSEADDR (set by pymavlink for the bind) is cleared, so no other socket can
+    bind the same address later and take the vehicle's datagrams. ``udpout``: bound to 127.0.0.1
+    when its peer is on loopback (unbound, the kernel would bind 0.0.0.0 at the first send) and
+    connected to the peer, so it hears that peer only (the kernel drops other senders).
     """
-    if not isinstance(conn, mavutil.mavudp) or conn.udp_server or conn.broadcast:
+    if not isinstance(conn, mavutil.mavudp) or conn.broadcast:
+        return
+    if conn.udp_server:
+        conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 0)
         return
     host, port = conn.destination_addr
     addr = (socket.gethostbyname(host), int(port))
@@ -207,7 +213,7 @@ class MavlinkLink:
         try:
             self.conn = mavutil.mavlink_connection(url, source_system=source_system,
                                                    source_component=source_component, dialect="common")
-            pin_udp_client(self.conn)
+            pin_udp_socket(self.conn)
         except (OSError, ValueError) as exc:
             raise LinkError(f"cannot open MAVLink connection {url!r}: {exc}") from None
         self._udp = isinstance(self.conn, mavutil.mavudp)

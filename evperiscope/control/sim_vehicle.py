@@ -45,7 +45,7 @@ from collections import deque
 
 import numpy as np
 
-from .mavlink_link import MODE_CODES, command_from_setpoint, mavlink2, mavutil, pin_udp_client, px4_custom_mode
+from .mavlink_link import MODE_CODES, command_from_setpoint, mavlink2, mavutil, pin_udp_socket, px4_custom_mode
 from ..geometry import euler_zyx_from_rot
 from ..messages import VehicleAction, VelocityCommand
 
@@ -78,7 +78,7 @@ class SimVehicle:
         angle); ``seed``: its RNG; ``boot_t_us``: simulated time (us) of ``time_boot_ms = 0``."""
         self.conn = mavutil.mavlink_connection(url, source_system=system_id, source_component=component_id,
                                                dialect="common")
-        pin_udp_client(self.conn)
+        pin_udp_socket(self.conn)
         self.takeoff_altitude_m = float(takeoff_altitude_m)
         self.offboard_timeout_s = offboard_timeout_s
         self.heartbeat_period_s = 1.0 / heartbeat_hz
