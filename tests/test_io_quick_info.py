@@ -320,28 +320,38 @@ def test_written_aedat4_quick(tmp_path):
     assert q.t_end_us == int(ev["t"][-1]) + 1 and q.n_events == 20_000 and exact.n_events == 19_997
 
 
-def test_aedat4_without_table_falls_back_and_cut_file_fails_like_info(tmp_path):
+def test_aedat4_without_table_falls_back_and_cut_file_keeps_its_packets(tmp_path):
     import struct
 
-    from evperiscope.errors import InputError
-    from evperiscope.io.aedat4 import _fb_field, _read_io_header
+    from evperiscope.io.aedat4_file import fb_field, read_data_table, read_header
 
     p = real_path(AEDAT4_REAL)
     data = bytearray(p.read_bytes())
-    _, _, pos, fb = _read_io_header(p)
-    struct.pack_into("<q", data, 18 + _fb_field(fb, struct.unpack_from("<I", fb, 0)[0], 1), -1)
+    hdr = read_header(p)
+    pos, fb = hdr.table_pos, hdr.fb
+    struct.pack_into("<q", data, 18 + fb_field(fb, struct.unpack_from("<I", fb, 0)[0], 1), -1)
     none = tmp_path / "notable.aedat4"
-    none.write_bytes(bytes(data[:pos]))  # dataTablePosition -1, no table: dv-processing indexes it by a scan
+    none.write_bytes(bytes(data[:pos]))  # dataTablePosition -1, no table: the packets are walked
     with open_source(none) as src:
         q = src.quick_info()
     assert q.exact is True and q.n_events == 111_954 and q.extra["quick"]["n_events"].startswith("counted")
     cut = tmp_path / "cut.aedat4"
-    for n in (len(data) - 10, pos - 5):  # inside the table; before it
-        cut.write_bytes(p.read_bytes()[:n])
-        for call in ("info", "quick_info"):  # the reader refuses a cut AEDAT4 at open: one clear error either way
-            with pytest.raises(InputError, match="AEDAT4"):
-                with open_source(cut) as src:
-                    getattr(src, call)()
+    cut.write_bytes(p.read_bytes()[:len(data) - 10])  # inside the table: every packet is there
+    for call in ("info", "quick_info"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", DataWarning)
+            with open_source(cut) as src:
+                got = getattr(src, call)()
+        assert got.exact is True and got.n_events == 111_954 and got.extra["n_imu"] == 475
+    rows = read_data_table(p, hdr)
+    whole = rows[rows["offset"] + rows["size"] <= pos - 5]  # the packets before the cut one
+    cut.write_bytes(p.read_bytes()[:pos - 5])
+    for call in ("info", "quick_info"):  # what the file holds, and one warning naming the cut
+        with pytest.warns(DataWarning, match="truncated or corrupt AEDAT4 file: a packet cut off"):
+            with open_source(cut) as src:
+                got = getattr(src, call)()
+        assert got.n_events == int(whole["n"][whole["stream"] == 0].sum()) > 100_000
+        assert got.extra["n_imu"] == int(whole["n"][whole["stream"] == 2].sum())
 
 
 def test_hdf5_quick_reads_only_the_end_rows(tmp_path, monkeypatch):
