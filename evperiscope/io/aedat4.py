@@ -21,7 +21,8 @@ import numpy as np
 from ..errors import DataWarning, InputError
 from ..events import EVENT_DTYPE, clip_to_sensor
 from ._stream import finish_stream, scan_counts
-from .aedat4_file import Corrupt, Header, count_elements, decode_events, iter_packets, read_data_table, read_header
+from .aedat4_file import (Corrupt, Header, check_times, count_elements, decode_events, iter_packets, read_data_table,
+                          read_header)
 from .source import EventSource, SourceInfo, TopicInfo
 
 
@@ -82,18 +83,22 @@ class Aedat4EventSource(EventSource):
         others = {i for i, s in hdr.streams.items() if s.type in ("IMUS", "TRIG")} if counts is not None else set()
         problems: list[str] = []
         n_read = 0
+        last_us = None
         for i, at, payload in iter_packets(self.path, hdr, {sid} | others, problems):
             try:
                 if i != sid:
                     counts[i] = counts.get(i, 0) + count_elements(payload, hdr.compression, hdr.streams[i].type)
                     continue
                 a = decode_events(payload, hdr.compression)
+                if a.shape[0]:
+                    check_times(a["t"], last_us)
             except Corrupt as exc:
-                problems.append(f"a corrupt packet at byte {at} ({exc})")
+                problems.append(f"the packet at byte {at}: {exc}")
                 break
             if a.shape[0] == 0:
                 continue
             n_read += a.shape[0]
+            last_us = int(a["t"][-1])
             if t_start_us is not None and int(a["t"][-1]) < t_start_us - self.reorder_buffer_us:
                 continue
             ev = _to_events(a)
@@ -107,7 +112,7 @@ class Aedat4EventSource(EventSource):
 
     def _damaged(self, why: str, n_read: int) -> None:
         if n_read == 0:
-            raise InputError(f"{self.path}: corrupt AEDAT4 file: {why}, before any event")
+            raise InputError(f"{self.path}: corrupt AEDAT4 file: {why} (no event before it)")
         warnings.warn(f"{self.path.name}: truncated or corrupt AEDAT4 file: {why}; "
                       f"read the {n_read:,} events before it", DataWarning, stacklevel=2)
 

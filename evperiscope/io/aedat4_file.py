@@ -27,6 +27,7 @@ MAX_HEADER_BYTES = 16 << 20  # IOHeader flatbuffer (infoNode XML included)
 MAX_PACKET_BYTES = 64 << 20  # one packet as stored (compressed)
 MAX_DECODED_BYTES = 256 << 20  # one packet or the data table, decompressed
 MAX_SENSOR = 8192  # largest sensor side accepted from the infoNode
+MAX_GAP_US = 600_000_000  # longest time step between two events of a stream (a flipped high time byte)
 COMPRESSIONS = {0: "none", 1: "LZ4", 2: "LZ4 high", 3: "Zstd", 4: "Zstd high"}
 
 # one EventPacket element (flatbuffer struct Event: int64 timestamp, int16 x, int16 y, bool polarity, pad 3)
@@ -222,13 +223,16 @@ def decompress(data: bytes, compression: int, limit: int = MAX_DECODED_BYTES) ->
     if compression in (1, 2):
         import lz4.frame
 
+        # LZ4 expands at most about 255 times: a first output buffer of that size holds a valid packet
         d = lz4.frame.LZ4FrameDecompressor()
         try:
-            out = d.decompress(data, max_length=limit)
+            out = d.decompress(data, max_length=min(limit, 256 * len(data) + 4096))
+            if not d.eof and not d.needs_input and len(out) < limit:
+                out += d.decompress(b"", max_length=limit - len(out))
         except RuntimeError as exc:
-            raise Corrupt(f"LZ4 data does not decompress ({exc})") from None
+            raise Corrupt(f"LZ4 data does not decompress ({str(exc).rsplit(': ', 1)[-1]})") from None
         if not d.eof:
-            raise Corrupt("LZ4 data cut off or larger than " + f"{limit} bytes")
+            raise Corrupt(f"LZ4 data cut off or larger than {limit} bytes")
         return out
     import io
 
@@ -238,7 +242,7 @@ def decompress(data: bytes, compression: int, limit: int = MAX_DECODED_BYTES) ->
         with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(data), read_across_frames=False) as r:
             out = r.read(limit + 1)
     except zstandard.ZstdError as exc:
-        raise Corrupt(f"Zstd data does not decompress ({exc})") from None
+        raise Corrupt(f"Zstd data does not decompress ({str(exc).rsplit(': ', 1)[-1]})") from None
     if len(out) > limit:
         raise Corrupt(f"Zstd data larger than {limit} bytes")
     return out
@@ -249,7 +253,7 @@ def _packet_root(buf: bytes, ident: bytes) -> tuple[bytes, int]:
     n = _u("<I", buf, 0)[0]
     if n + 4 > len(buf) or n < 8:
         raise Corrupt(f"size prefix of {n} bytes in a payload of {len(buf)}")
-    fb = buf[4:4 + n]
+    fb = memoryview(buf)[4:4 + n]
     if fb[4:8] != ident:
         raise Corrupt(f"payload identifier {bytes(fb[4:8])!r}, expected {ident!r}")
     return fb, _root(fb)
@@ -260,6 +264,20 @@ def decode_events(payload: bytes, compression: int) -> np.ndarray:
     fb, root = _packet_root(decompress(payload, compression), b"EVTS")
     at, n = fb_vector(fb, root, 0, EVENT_STRUCT.itemsize)
     return np.frombuffer(fb, dtype=EVENT_STRUCT, count=n, offset=at) if n else np.zeros(0, EVENT_STRUCT)
+
+
+def check_times(t: np.ndarray, prev_us: int | None) -> None:
+    """Corrupt unless the timestamps ``t`` of one event packet are sorted (dv's event stores always
+    are) and no step, from the previous packet's last event ``prev_us`` on, jumps ahead by more than
+    :data:`MAX_GAP_US` or back by more than that (a damaged time field, not a pause of the camera)."""
+    if t.shape[0] > 1:
+        d = np.diff(t)
+        if int(d.min()) < 0:
+            raise Corrupt("events out of time order inside the packet")
+        if int(d.max()) > MAX_GAP_US:
+            raise Corrupt(f"a time jump of {int(d.max()) / 1e6:.0f} s inside the packet")
+    if prev_us is not None and abs(int(t[0]) - prev_us) > MAX_GAP_US:
+        raise Corrupt(f"a time jump of {(int(t[0]) - prev_us) / 1e6:.0f} s from the packet before")
 
 
 _IDENT = {"IMUS": b"IMUS", "TRIG": b"TRIG", "EVTS": b"EVTS"}
