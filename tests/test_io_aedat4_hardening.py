@@ -46,7 +46,7 @@ def _packets(data: bytes) -> list[tuple[int, int, int]]:
     fb = data[18:hdr_end]
     pos = struct.unpack_from("<q", fb, fb_field(fb, struct.unpack_from("<I", fb, 0)[0], 1))[0]
     out, at = [], hdr_end
-    while at < pos:
+    while at < (pos if pos > 0 else len(data)):
         sid, n = struct.unpack_from("<ii", data, at)
         out.append((at, sid, n))
         at += 8 + n
@@ -179,7 +179,7 @@ def test_header_size_and_compression_code(base, tmp_path):
 
 
 def _recompressed(data: bytes, compression: int) -> bytes:
-    """The LZ4 file ``data`` with every packet stored under ``compression`` (0 none, 3 Zstd), no data table."""
+    """The LZ4 file ``data`` with every packet stored under ``compression`` (0 none, 1 LZ4, 3 Zstd), no data table."""
     import lz4.frame
     import zstandard
 
@@ -192,7 +192,7 @@ def _recompressed(data: bytes, compression: int) -> bytes:
     out = [bytes(head)]
     for at, sid, n in _packets(data):
         raw = lz4.frame.decompress(data[at + 8:at + 8 + n])
-        body = raw if compression == 0 else zstandard.ZstdCompressor().compress(raw)
+        body = {0: raw, 1: lz4.frame.compress(raw)}.get(compression) or zstandard.ZstdCompressor().compress(raw)
         out.append(struct.pack("<ii", sid, len(body)) + body)
     return b"".join(out)
 
@@ -207,6 +207,23 @@ def test_uncompressed_and_zstd_packets(base, tmp_path, compression):
     got, warns = _read(_damaged(tmp_path, data + b"\x05" * 11))  # no table: appended bytes are a bad packet
     np.testing.assert_array_equal(got, ev)
     assert len(warns) == 1
+
+
+def test_decoded_packet_size_is_capped(base, tmp_path):
+    """A packet that would decode to 100 MiB (an LZ4 bomb of 0.4 MiB) is refused at the 64 MiB cap."""
+    import resource
+
+    import lz4.frame
+
+    p, ev = base
+    data = _recompressed(p.read_bytes(), 1)  # LZ4 again, without a table: packets can change size
+    at, _, n = _packets(data)[2]
+    bomb = lz4.frame.compress(struct.pack("<I", 100 << 20) + bytes(100 << 20))
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    got, warns = _read(_damaged(tmp_path, data[:at] + struct.pack("<ii", 0, len(bomb)) + bomb + data[at + 8 + n:]))
+    np.testing.assert_array_equal(got, ev[:2 * PER_PACKET])
+    assert len(warns) == 1 and "over 64 MiB decoded" in warns[0]
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0 < 200 << 10  # KiB
 
 
 def test_appended_garbage_after_the_table_and_a_bad_table(base, tmp_path):

@@ -25,7 +25,8 @@ from ..errors import InputError
 MAGIC = b"#!AER-DAT4.0\r\n"
 MAX_HEADER_BYTES = 16 << 20  # IOHeader flatbuffer (infoNode XML included)
 MAX_PACKET_BYTES = 64 << 20  # one packet as stored (compressed)
-MAX_DECODED_BYTES = 256 << 20  # one packet or the data table, decompressed
+MAX_DECODED_BYTES = 64 << 20  # one packet, decompressed (4 Mi events)
+MAX_TABLE_BYTES = 256 << 20  # the data table, as stored and decompressed
 MAX_SENSOR = 8192  # largest sensor side accepted from the infoNode
 MAX_GAP_US = 600_000_000  # longest time step between two events of a stream (a flipped high time byte)
 COMPRESSIONS = {0: "none", 1: "LZ4", 2: "LZ4 high", 3: "Zstd", 4: "Zstd high"}
@@ -198,10 +199,12 @@ def iter_packets(path: Path, hdr: Header, wanted: set[int], problems: list[str])
             if sid not in hdr.streams:
                 problems.append(f"unknown stream id {sid} at byte {at}")
                 return
-            if n <= 0 or n > MAX_PACKET_BYTES or at + 8 + n > end:
-                cut = at + 8 + n > end and 0 < n <= MAX_PACKET_BYTES
-                problems.append(f"a packet cut off at byte {at}" if cut and end == hdr.size
-                                else f"a packet of {n} bytes at byte {at}")
+            if n <= 0 or n > MAX_PACKET_BYTES:
+                problems.append(f"a packet size of {n} bytes at byte {at}")
+                return
+            if at + 8 + n > end:
+                problems.append(f"a packet cut off at byte {at}" if end == hdr.size
+                                else f"a packet at byte {at} running into the data table")
                 return
             if sid in wanted:
                 data = fh.read(n)
@@ -232,7 +235,7 @@ def decompress(data: bytes, compression: int, limit: int = MAX_DECODED_BYTES) ->
         except RuntimeError as exc:
             raise Corrupt(f"LZ4 data does not decompress ({str(exc).rsplit(': ', 1)[-1]})") from None
         if not d.eof:
-            raise Corrupt(f"LZ4 data cut off or larger than {limit} bytes")
+            raise Corrupt(f"LZ4 data cut off or over {limit >> 20} MiB decoded")
         return out
     import io
 
@@ -244,7 +247,7 @@ def decompress(data: bytes, compression: int, limit: int = MAX_DECODED_BYTES) ->
     except zstandard.ZstdError as exc:
         raise Corrupt(f"Zstd data does not decompress ({str(exc).rsplit(': ', 1)[-1]})") from None
     if len(out) > limit:
-        raise Corrupt(f"Zstd data larger than {limit} bytes")
+        raise Corrupt(f"Zstd data over {limit >> 20} MiB decoded")
     return out
 
 
@@ -300,12 +303,12 @@ def read_data_table(path: Path, hdr: Header) -> np.ndarray | None:
     describe packets of this file (unknown streams, offsets out of order or outside the packet area).
     """
     pos = hdr.table_pos
-    if pos < hdr.data_start or pos >= hdr.size or hdr.size - pos > MAX_PACKET_BYTES * 4:
+    if pos < hdr.data_start or pos >= hdr.size or hdr.size - pos > MAX_TABLE_BYTES:
         return None
     try:
         with open(path, "rb") as fh:
             fh.seek(pos)
-            buf = decompress(fh.read(hdr.size - pos), hdr.compression)
+            buf = decompress(fh.read(hdr.size - pos), hdr.compression, MAX_TABLE_BYTES)
         fb, root = _packet_root(buf, b"FTAB")
         vec, count = fb_vector(fb, root, 0, 4)
         rows = np.zeros(count, dtype=TABLE_DTYPE)
@@ -324,12 +327,21 @@ def read_data_table(path: Path, hdr: Header) -> np.ndarray | None:
 
 def _table_ok(rows: np.ndarray, hdr: Header) -> bool:
     """Rows that can describe this file's packets: known streams, sizes within the packet cap,
-    offsets increasing and inside the packet area, no overlap, counts >= 0, TimestampStart <= End."""
+    offsets increasing and inside the packet area, no overlap, counts >= 0, TimestampStart <= End,
+    and event packets whose times follow the rule of :func:`check_times`."""
     if rows.shape[0] == 0:
         return True
     off, size = rows["offset"], rows["size"].astype(np.int64)
-    return bool(np.isin(rows["stream"], np.fromiter(hdr.streams, dtype=np.int64)).all()
-                and (size > 0).all() and (size <= MAX_PACKET_BYTES).all()
-                and off[0] >= hdr.data_start + 8 and off[-1] + size[-1] <= hdr.table_pos
-                and (off[1:] >= off[:-1] + size[:-1] + 8).all()
-                and (rows["n"] >= 0).all() and (rows["t0"] <= rows["t1"]).all())
+    if not (np.isin(rows["stream"], np.fromiter(hdr.streams, dtype=np.int64)).all()
+            and (size > 0).all() and (size <= MAX_PACKET_BYTES).all()
+            and off[0] >= hdr.data_start + 8 and off[-1] + size[-1] <= hdr.table_pos
+            and (off[1:] >= off[:-1] + size[:-1] + 8).all()
+            and (rows["n"] >= 0).all() and (rows["t0"] <= rows["t1"]).all()):
+        return False
+    for sid, s in hdr.streams.items():
+        ev = rows[rows["stream"] == sid]
+        if s.type == "EVTS" and ev.shape[0] and not (
+                (ev["t1"] - ev["t0"] <= np.maximum(ev["n"] - 1, 0) * MAX_GAP_US).all()
+                and (np.abs(ev["t0"][1:] - ev["t1"][:-1]) <= MAX_GAP_US).all()):
+            return False
+    return True
