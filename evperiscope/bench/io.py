@@ -158,9 +158,9 @@ def _files(rates: _Rates, rep: Report, ev: np.ndarray, reps: int) -> dict[str, f
                   _best(lambda: _drain(lambda: Hdf5EventSource(p)), reps))
         m = min(n, 300_000)  # the AEDAT4 writer fills dv EventStores per event
         p = d / "bench.aedat4"
-        rates.add("AEDAT4 (dv-processing)", "write_aedat4 (push_back per event)", m,
+        rates.add("AEDAT4", "write_aedat4 (dv-processing, push_back per event)", m,
                   _best(lambda: write_aedat4(p, ev[:m], W, H), 1))
-        rates.add("AEDAT4 (dv-processing)", "Aedat4EventSource.chunks", m,
+        rates.add("AEDAT4", "Aedat4EventSource.chunks (checked packets)", m,
                   _best(lambda: _drain(lambda: Aedat4EventSource(p)), reps))
 
         # peak memory while streaming (numpy allocations, tracemalloc): bounded by chunk / block sizes

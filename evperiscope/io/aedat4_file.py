@@ -226,17 +226,22 @@ def decompress(data: bytes, compression: int, limit: int = MAX_DECODED_BYTES) ->
     if compression in (1, 2):
         import lz4.frame
 
-        # LZ4 expands at most about 255 times: a first output buffer of that size holds a valid packet
+        # output in pieces growing geometrically from a few times the input: no buffer of ``limit``
+        # bytes for a small packet, few calls for a large one
         d = lz4.frame.LZ4FrameDecompressor()
+        pieces, total, step, feed = [], 0, min(limit, 4 * len(data) + (64 << 10)), data
         try:
-            out = d.decompress(data, max_length=min(limit, 256 * len(data) + 4096))
-            if not d.eof and not d.needs_input and len(out) < limit:
-                out += d.decompress(b"", max_length=limit - len(out))
+            while True:
+                pieces.append(d.decompress(feed, max_length=step))
+                feed, total = b"", total + len(pieces[-1])
+                if d.eof or d.needs_input or total >= limit:
+                    break
+                step = min(limit - total, total)
         except RuntimeError as exc:
             raise Corrupt(f"LZ4 data does not decompress ({str(exc).rsplit(': ', 1)[-1]})") from None
         if not d.eof:
             raise Corrupt(f"LZ4 data cut off or over {limit >> 20} MiB decoded")
-        return out
+        return pieces[0] if len(pieces) == 1 else b"".join(pieces)
     import io
 
     import zstandard
@@ -277,7 +282,7 @@ def check_times(t: np.ndarray, prev_us: int | None) -> None:
         d = np.diff(t)
         if int(d.min()) < 0:
             raise Corrupt("events out of time order inside the packet")
-        if int(d.max()) > MAX_GAP_US:
+        if int(t[-1]) - int(t[0]) > MAX_GAP_US and int(d.max()) > MAX_GAP_US:
             raise Corrupt(f"a time jump of {int(d.max()) / 1e6:.0f} s inside the packet")
     if prev_us is not None and abs(int(t[0]) - prev_us) > MAX_GAP_US:
         raise Corrupt(f"a time jump of {(int(t[0]) - prev_us) / 1e6:.0f} s from the packet before")
