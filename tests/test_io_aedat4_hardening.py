@@ -209,6 +209,43 @@ def test_uncompressed_and_zstd_packets(base, tmp_path, compression):
     assert len(warns) == 1
 
 
+def _shift_times(data: bytes, k: int, index: slice, dt_us: int) -> bytes:
+    """``data`` (LZ4 packets, no table) with the times of events ``index`` of packet ``k`` moved by ``dt_us``."""
+    import lz4.frame
+
+    from evperiscope.io.aedat4_file import EVENT_STRUCT, fb_vector
+
+    at, sid, n = _packets(data)[k]
+    raw = bytearray(lz4.frame.decompress(data[at + 8:at + 8 + n]))
+    fb = bytes(raw[4:])
+    vec, count = fb_vector(fb, struct.unpack_from("<I", fb, 0)[0], 0, EVENT_STRUCT.itemsize)
+    a = np.frombuffer(bytes(raw), EVENT_STRUCT, count=count, offset=4 + vec).copy()
+    a["t"][index] += dt_us
+    raw[4 + vec:4 + vec + a.nbytes] = a.tobytes()
+    body = lz4.frame.compress(bytes(raw))
+    return data[:at] + struct.pack("<ii", sid, len(body)) + body + data[at + 8 + n:]
+
+
+@pytest.mark.parametrize("index, dt_us, kept", [
+    (slice(-1, None), 1 << 27, 4),  # the last event 134 s late: seen at the next packet, both dropped
+    (slice(0, 1), -(1 << 27), 3),  # packet 4's first event 134 s early: it and packet 3 dropped
+    (slice(500, 501), 1 << 40, 4),  # an event in the middle 12 days late: packet 4 out of order
+    (slice(None), 300_000_000, N_PACKETS),  # packets 4.. 5 min later (a pause of the camera): kept
+    (slice(None), 1 << 30, 3),  # packets 4.. 18 min later: over MAX_GAP_US, packet 3 dropped too
+])
+def test_time_field_damage(base, tmp_path, index, dt_us, kept):
+    p, ev = base
+    data = _shift_times(_recompressed(p.read_bytes(), 1), 4, index, dt_us)
+    for k in range(5, N_PACKETS if index == slice(None) else 5):
+        data = _shift_times(data, k, index, dt_us)
+    got, warns = _read(_damaged(tmp_path, data))
+    if kept == N_PACKETS:
+        assert got.shape[0] == ev.shape[0] and warns == []
+    else:
+        np.testing.assert_array_equal(got, ev[:kept * PER_PACKET])
+        assert len(warns) == 1 and "packet at byte" in warns[0]
+
+
 def test_decoded_packet_size_is_capped(base, tmp_path):
     """A packet that would decode to 100 MiB (an LZ4 bomb of 0.4 MiB) is refused at the 64 MiB cap."""
     import resource

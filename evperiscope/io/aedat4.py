@@ -21,8 +21,8 @@ import numpy as np
 from ..errors import DataWarning, InputError
 from ..events import EVENT_DTYPE, clip_to_sensor
 from ._stream import finish_stream, scan_counts
-from .aedat4_file import (Corrupt, Header, check_times, count_elements, decode_events, iter_packets, read_data_table,
-                          read_header)
+from .aedat4_file import (Corrupt, Header, TimeStep, check_times, count_elements, decode_events, iter_packets,
+                          read_data_table, read_header)
 from .source import EventSource, SourceInfo, TopicInfo
 
 
@@ -75,30 +75,43 @@ class Aedat4EventSource(EventSource):
     def close(self) -> None:
         self._hdr = None
 
-    def _raw_chunks(self, t_start_us=None, bar=None, counts: dict[int, int] | None = None) -> Iterator[np.ndarray]:
-        """The event stream's packets as event arrays; with ``counts``, also the element count of every
-        IMU and trigger packet by stream id. Stops at the first damaged packet (see the module doc)."""
+    def _checked_packets(self, counts: dict[int, int] | None, problems: list[str]) -> Iterator[np.ndarray]:
+        """The event stream's decoded packets (:data:`~evperiscope.io.aedat4_file.EVENT_STRUCT`), each
+        held back until the next one shows that time runs on between them; with ``counts``, also the
+        element count of every IMU and trigger packet by stream id. Stops at the first damaged packet,
+        its reason in ``problems``."""
         hdr = self._hdr
         sid = hdr.by_name()[self.stream].id
         others = {i for i, s in hdr.streams.items() if s.type in ("IMUS", "TRIG")} if counts is not None else set()
-        problems: list[str] = []
-        n_read = 0
-        last_us = None
+        held = None
         for i, at, payload in iter_packets(self.path, hdr, {sid} | others, problems):
             try:
                 if i != sid:
                     counts[i] = counts.get(i, 0) + count_elements(payload, hdr.compression, hdr.streams[i].type)
                     continue
                 a = decode_events(payload, hdr.compression)
-                if a.shape[0]:
-                    check_times(a["t"], last_us)
+                if a.shape[0] == 0:
+                    continue
+                check_times(a["t"], None if held is None else int(held["t"][-1]), self.reorder_buffer_us)
             except Corrupt as exc:
-                problems.append(f"the packet at byte {at}: {exc}")
+                problems.append(f"the packet at byte {at}" + (" or the one before" if isinstance(exc, TimeStep)
+                                                               else "") + f": {exc}")
+                if isinstance(exc, TimeStep):
+                    held = None
                 break
-            if a.shape[0] == 0:
-                continue
+            if held is not None:
+                yield held
+            held = a
+        if held is not None:
+            yield held
+
+    def _raw_chunks(self, t_start_us=None, bar=None, counts: dict[int, int] | None = None) -> Iterator[np.ndarray]:
+        """The event stream's packets as event arrays (see :meth:`_checked_packets`); a damaged packet
+        ends them with a warning, or an InputError when no event came before it."""
+        problems: list[str] = []
+        n_read = 0
+        for a in self._checked_packets(counts, problems):
             n_read += a.shape[0]
-            last_us = int(a["t"][-1])
             if t_start_us is not None and int(a["t"][-1]) < t_start_us - self.reorder_buffer_us:
                 continue
             ev = _to_events(a)

@@ -274,18 +274,23 @@ def decode_events(payload: bytes, compression: int) -> np.ndarray:
     return np.frombuffer(fb, dtype=EVENT_STRUCT, count=n, offset=at) if n else np.zeros(0, EVENT_STRUCT)
 
 
-def check_times(t: np.ndarray, prev_us: int | None) -> None:
+class TimeStep(Corrupt):
+    """A packet whose first event does not follow the previous packet's last one: either is damaged."""
+
+
+def check_times(t: np.ndarray, prev_us: int | None, back_us: int) -> None:
     """Corrupt unless the timestamps ``t`` of one event packet are sorted (dv's event stores always
-    are) and no step, from the previous packet's last event ``prev_us`` on, jumps ahead by more than
-    :data:`MAX_GAP_US` or back by more than that (a damaged time field, not a pause of the camera)."""
+    are) without a step over :data:`MAX_GAP_US` (a damaged time field, not a pause of the camera);
+    :class:`TimeStep` unless its first event lies within ``back_us`` before .. MAX_GAP_US after
+    ``prev_us``, the last event of the packet before (a flipped time field in either packet)."""
     if t.shape[0] > 1:
         d = np.diff(t)
         if int(d.min()) < 0:
             raise Corrupt("events out of time order inside the packet")
         if int(t[-1]) - int(t[0]) > MAX_GAP_US and int(d.max()) > MAX_GAP_US:
             raise Corrupt(f"a time jump of {int(d.max()) / 1e6:.0f} s inside the packet")
-    if prev_us is not None and abs(int(t[0]) - prev_us) > MAX_GAP_US:
-        raise Corrupt(f"a time jump of {(int(t[0]) - prev_us) / 1e6:.0f} s from the packet before")
+    if prev_us is not None and not -back_us <= int(t[0]) - prev_us <= MAX_GAP_US:
+        raise TimeStep(f"its first event {(int(t[0]) - prev_us) / 1e6:+.3f} s from the last one before it")
 
 
 _IDENT = {"IMUS": b"IMUS", "TRIG": b"TRIG", "EVTS": b"EVTS"}
