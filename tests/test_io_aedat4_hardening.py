@@ -178,6 +178,17 @@ def test_header_size_and_compression_code(base, tmp_path):
         Aedat4EventSource(_damaged(tmp_path, data)).open()
 
 
+def test_a_wrong_table_position_does_not_cut_the_packets(base, tmp_path):
+    p, ev = base
+    data = bytearray(p.read_bytes())
+    fb = bytes(data[18:18 + struct.unpack_from("<i", data, 14)[0]])
+    pos_at = 18 + fb_field(fb, struct.unpack_from("<I", fb, 0)[0], 1)
+    struct.pack_into("<q", data, pos_at, _packets(bytes(data))[5][0] + 20)  # inside packet 5
+    got, warns = _read(_damaged(tmp_path, data))
+    np.testing.assert_array_equal(got, ev)  # the table itself then reads as a bad packet at the end
+    assert len(warns) == 1 and "unknown stream id" in warns[0]
+
+
 def _recompressed(data: bytes, compression: int) -> bytes:
     """The LZ4 file ``data`` with every packet stored under ``compression`` (0 none, 1 LZ4, 3 Zstd), no data table."""
     import lz4.frame
@@ -277,8 +288,9 @@ def test_appended_garbage_after_the_table_and_a_bad_table(base, tmp_path):
     hdr = read_header(p)
     bad = bytearray(data)
     bad[hdr.table_pos:] = bytes(len(bad) - hdr.table_pos)  # a zeroed table: quick counts instead
-    with Aedat4EventSource(_damaged(tmp_path, bad)) as src:
-        quick = src.quick_info()
+    with pytest.warns(DataWarning, match="a packet size of 0 bytes"):  # the zeros read as a packet
+        with Aedat4EventSource(_damaged(tmp_path, bad)) as src:
+            quick = src.quick_info()
     assert quick.exact is True and quick.n_events == ev.shape[0]
 
 

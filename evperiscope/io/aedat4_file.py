@@ -62,13 +62,9 @@ class Header:
     compression: int
     table_pos: int
     data_start: int  # first packet header
+    data_end: int  # where packets stop: the data table when one starts there, else the end of file
     streams: dict[int, Stream] = field(default_factory=dict)
     fb: bytes = b""
-
-    @property
-    def data_end(self) -> int:
-        """Where packets stop: the data table when it lies within the file, else the end of file."""
-        return self.table_pos if self.data_start <= self.table_pos <= self.size else self.size
 
     def by_name(self) -> dict[str, Stream]:
         return {s.name: s for s in self.streams.values()}
@@ -110,6 +106,19 @@ def _root(buf: bytes) -> int:
 
 # ------------------------------------------------------------------ header
 
+_LZ4_MAGIC = b"\x04\x22\x4d\x18"
+_ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+
+
+def _table_pos(fb: bytes) -> int:
+    """The IOHeader's dataTablePosition (-1 when absent or unreadable)."""
+    try:
+        at = fb_field(fb, _root(fb), 1)
+        return _u("<q", fb, at)[0] if at else -1
+    except Corrupt:
+        return -1
+
+
 def read_header(path: Path) -> Header:
     """The checked IOHeader of ``path``; one clear InputError for a file that is not AEDAT4 or whose
     header is cut off, corrupt, names an unknown compression or an impossible sensor size."""
@@ -125,6 +134,10 @@ def read_header(path: Path) -> Header:
             if n <= 0 or n > MAX_HEADER_BYTES or 18 + n > size:
                 raise InputError(f"{path}: truncated or corrupt AEDAT4 file (header of {n} bytes, file of {size})")
             fb = fh.read(n)
+            table_head = b""
+            if 18 + n <= _table_pos(fb) < size:
+                fh.seek(_table_pos(fb))
+                table_head = fh.read(12)
     except OSError as exc:
         raise InputError(f"{path}: cannot read ({exc.strerror})") from None
     try:  # IOHeader: field 0 compression (int32), 1 dataTablePosition (int64), 2 infoNode (string)
@@ -138,7 +151,11 @@ def read_header(path: Path) -> Header:
         raise InputError(f"{path}: corrupt AEDAT4 header ({exc})") from None
     if comp not in COMPRESSIONS:
         raise InputError(f"{path}: corrupt AEDAT4 header (unknown compression code {comp})")
-    hdr = Header(size=size, compression=comp, table_pos=pos, data_start=18 + n, fb=fb)
+    # packets end where a table starts (its compression's magic bytes, or the FTAB identifier): a
+    # damaged dataTablePosition pointing anywhere else does not cut the packets short
+    magic = {0: (8, b"FTAB"), 1: (0, _LZ4_MAGIC), 2: (0, _LZ4_MAGIC), 3: (0, _ZSTD_MAGIC), 4: (0, _ZSTD_MAGIC)}[comp]
+    end = pos if table_head[magic[0]:magic[0] + 4] == magic[1] else size
+    hdr = Header(size=size, compression=comp, table_pos=pos, data_start=18 + n, data_end=end, fb=fb)
     hdr.streams = _parse_streams(path, text)
     return hdr
 
