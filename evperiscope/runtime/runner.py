@@ -104,7 +104,7 @@ class Runner:
         """Optional controller stage (``control.preview.CommandPreview`` on a replay)."""
 
     def _is_live(self) -> bool:
-        from ..io.live import LiveEventSource
+        from ..io.live_base import LiveEventSource
 
         return isinstance(self.source, LiveEventSource)
 
