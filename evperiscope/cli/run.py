@@ -14,7 +14,8 @@ sources:
   dv://HOST:PORT     a DV Network TCP server output (dv://7777 = 127.0.0.1:7777; not encrypted: tunnel it)
   camera[:SERIAL]    an iniVation camera on USB
   A live source has no camera info (give --calib) and no time range (--start / --end do not apply);
-  Ctrl-C ends it and the exports are still written.
+  Ctrl-C ends it and the exports are still written. A dv:// stream ends after --stall-s seconds without
+  a complete packet, when the writer disconnects or sends a malformed stream (--reconnect: connect again).
 calibration:
   --calib, else the recording's sensor_msgs/CameraInfo, else the built-in DVXplorer Micro fisheye;
   the first line printed says which.
@@ -57,6 +58,10 @@ def register(sub) -> None:
     p.add_argument("--image-every", type=int, default=None, metavar="N",
                    help="log the decay image and mask every N windows (viewers)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--stall-s", type=float, metavar="S",
+                   help="dv:// stream: end after S seconds without a complete packet (default 10)")
+    p.add_argument("--reconnect", action="store_true",
+                   help="dv:// stream: connect again after a stall, a disconnect or a malformed stream")
     p.set_defaults(func=main)
 
 
@@ -79,16 +84,24 @@ def _open(args):
     from ..config import load_config
     from ..errors import CalibrationError, InputError
     from ..io.base import open_source
+    from ..io.live_base import LiveEventSource
 
     cfg = load_config(args.config)
     if args.rotors is not None:
         if args.rotors < 1:
             raise InputError(f"--rotors must be at least 1, got {args.rotors}")
         cfg = cfg.replace(geometry={"n_rotors": args.rotors})
-    src = open_source(args.source, topic=args.topic)
-    with src:
+    src = open_source(args.source, topic=args.topic, **_live_options(args))
+    live = isinstance(src, LiveEventSource)
+    src.open()
+    try:
         cam, cam_from = _camera(args, src)
         info = src.quick_info()  # time range from the file's summary: no scan of the events before the run
+    except BaseException:
+        src.close()
+        raise
+    if not live:
+        src.close()  # a live source stays connected: what arrives before the run starts is not lost
     if info.width and info.height and (info.width, info.height) != (cam.width, cam.height):
         if args.calib:
             raise CalibrationError(f"calibration is {cam.width}x{cam.height} but the recording's sensor is "
@@ -97,6 +110,22 @@ def _open(args):
                     "give --calib for this camera's own)"
         cam = cam.with_size(info.width, info.height)
     return src, info, cfg, cam, cam_from
+
+
+def _live_options(args) -> dict:
+    """``--stall-s`` / ``--reconnect`` for a dv:// source (an error for any other)."""
+    from ..errors import InputError
+    from ..io.live import is_live_url
+
+    given = args.stall_s is not None or args.reconnect
+    if not given:
+        return {}
+    if not (is_live_url(args.source) and not str(args.source).strip().startswith("camera")):
+        raise InputError("--stall-s and --reconnect apply to a dv://HOST:PORT source only")
+    opts = {"reconnect": bool(args.reconnect)}
+    if args.stall_s is not None:
+        opts["stall_timeout_s"] = args.stall_s
+    return opts
 
 
 def _time_range(args, info):
@@ -149,12 +178,12 @@ def _observers_and_controller(args, cfg, cam, control):
     return observers, CommandPreview(cfg)
 
 
-def main(args) -> int:
+def _runner(args, src, info, cfg, cam, cam_from):
+    """The Runner the flags ask for over the opened ``src`` (and the attitude input to close after it)."""
     from ..errors import InputError
     from ..pipeline import Pipeline
     from ..runtime import RunControl, Runner, read_ground_truth
 
-    src, info, cfg, cam, cam_from = _open(args)
     pipeline = Pipeline(cfg, cam, detect_only=args.detect_only)
     t_start, t_end = _time_range(args, info)
     attitude = None
@@ -179,6 +208,16 @@ def main(args) -> int:
     runner = Runner(src, pipeline, observers, control=control, realtime=args.realtime or args.tune,
                     t_start_us=t_start, t_end_us=t_end, ground_truth=gt, name=Path(args.source).name,
                     progress=not args.no_progress and sys.stderr.isatty(), attitude=attitude, controller=preview)
+    return runner, attitude
+
+
+def main(args) -> int:
+    src, info, cfg, cam, cam_from = _open(args)
+    try:
+        runner, attitude = _runner(args, src, info, cfg, cam, cam_from)
+    except BaseException:
+        src.close()  # a live source is still connected
+        raise
     try:
         summary = runner.run()
     finally:

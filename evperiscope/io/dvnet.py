@@ -319,19 +319,21 @@ def _info_xml(width: int, height: int, camera: str, stream_id: int = 0) -> bytes
             + '</node></node></node></dv>\n').encode()
 
 
-def encode_io_header(width: int, height: int, camera: str = "", stream_id: int = 0) -> bytes:
-    """An uncompressed IOHeader declaring one event stream (size prefix included)."""
+def encode_io_header(width: int, height: int, camera: str = "", stream_id: int = 0,
+                     compression: str = "NONE") -> bytes:
+    """An IOHeader declaring one event stream (size prefix included)."""
+    code = {v: k for k, v in _COMPRESSION.items()}[compression]
     xml = _info_xml(width, height, camera, stream_id)
     # from byte 4: root offset (table at 24), "IOHE", vtable (12..22) + 2 pad, table (24..48): soffset,
     # compression, infoNode offset, 4 pad, int64 data table position; then the string (length, text, NUL)
     body = struct.pack("<I", 20) + b"IOHE" + struct.pack("<HHHHH", 10, 24, 4, 16, 8) + b"\0\0"
-    body += struct.pack("<iII", 12, 0, 48 - 32) + b"\0" * 4 + struct.pack("<q", -1)
+    body += struct.pack("<iII", 12, code, 48 - 32) + b"\0" * 4 + struct.pack("<q", -1)
     body += struct.pack("<I", len(xml)) + xml + b"\0"
     body += b"\0" * (-(len(body) + 4) % 8)
     return struct.pack("<I", len(body)) + body
 
 
-def encode_event_packet(ev: np.ndarray, stream_id: int = 0) -> bytes:
+def encode_event_packet(ev: np.ndarray, stream_id: int = 0, compression: str = "NONE") -> bytes:
     """An EventPacket of ``ev`` (EVENT_DTYPE or DV_EVENT fields) with its 8-byte packet header."""
     n = ev.shape[0]
     a = np.zeros(n, dtype=DV_EVENT)
@@ -343,6 +345,14 @@ def encode_event_packet(ev: np.ndarray, stream_id: int = 0) -> bytes:
     head += struct.pack("<iII", 6, 4, n)
     body = head + a.tobytes()
     pkt = struct.pack("<I", len(body)) + body
+    if compression.startswith("LZ4"):
+        import lz4.frame
+
+        pkt = lz4.frame.compress(pkt)
+    elif compression.startswith("ZSTD"):
+        import zstandard
+
+        pkt = zstandard.ZstdCompressor().compress(pkt)
     return struct.pack("<ii", stream_id, len(pkt)) + pkt
 
 

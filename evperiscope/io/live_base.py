@@ -27,7 +27,7 @@ from ._stream import cut_chunk
 from .dvnet import DV_EVENT
 from .source import EventSource, SourceInfo
 
-PACKET_SPAN_US = 10_000_000
+PACKET_SPAN_US = 1_000_000
 """Events more than this far from their packet's median timestamp are corrupt (dropped and counted)."""
 
 def _dv_message(exc: Exception) -> str:
