@@ -321,3 +321,19 @@ def test_cli_run_survives_a_malformed_peer(peer, clean_rss, name):
     if rc:
         assert err.strip().startswith("evperiscope run: error:") and len(err.strip().splitlines()) == 1, err
     assert rss < clean_rss + 200, (rss, clean_rss)
+
+
+@pytest.mark.slow
+def test_bench_soak_reports_the_runs_memory(tmp_path, capsys):
+    """A few seconds of the soak: the replay reaches the run, RSS is sampled, the report has its figures."""
+    import json
+
+    from evperiscope.cli.main import main
+
+    rc = main(["bench", "soak", "--minutes", "0.05", "--warmup-s", "1", "--out-dir", str(tmp_path), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    d = out["data"]
+    assert d["exit_code"] == 0 and d["events_sent"] > 0 and len(d["samples"]) >= 3, d
+    assert d["warmup_s"] == 1 and d["growth_mb"] is not None and d["target_growth_mb"] == 20
+    assert (tmp_path / "soak.rrd").stat().st_size > 0 and "events" in (tmp_path / "run.log").read_text()

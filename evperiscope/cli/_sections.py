@@ -3,7 +3,8 @@
 A section's command-line module ``evperiscope.cli.<command>_<name>`` (e.g.
 ``cli/eval_pose.py``) exposes ``HELP`` (one line), ``add_arguments(parser)``
 and ``run(args) -> Report``, calling the library's typed function
-(``evperiscope.eval.pose``...). A section without such a module is loaded from
+(``evperiscope.eval.pose``...); ``ON_REQUEST = True`` keeps a long section out
+of the run of every section. A section without such a module is loaded from
 the library package itself. Every section takes ``--json``.
 """
 
@@ -52,6 +53,9 @@ def register_sectioned(sub, command: str, package: str, names: list[str], help_:
             return 2
         full = Report(f"evperiscope {command}: all sections")
         for name, mod in mods.items():
+            if getattr(mod, "ON_REQUEST", False):  # a long run (bench soak): only when named
+                full.notes.append(f"[{name}] not run: name it (evperiscope {command} {name})")
+                continue
             sp = argparse.ArgumentParser()
             mod.add_arguments(sp)
             a = sp.parse_args([])
