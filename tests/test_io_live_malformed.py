@@ -196,12 +196,14 @@ def test_corrupt_packet_contents_are_skipped_and_counted(peer):
     raw = [bytearray(encode_event_packet(e)) for e in pk]
     raw[1][8 + 8:8 + 12] = b"ZZZZ"  # packet 1: its flatbuffer identifier flipped
     raw[2][8 + 32 + 16 * 10 + 7] ^= 0x40  # packet 2, event 10: a high timestamp byte flipped (years away)
+    off = 8 + 32 + 16 * 20  # packet 3, event 20: 0.3 s ahead of its neighbours (within a second of the rest)
+    struct.pack_into("<q", raw[3], off, int(pk[3]["t"][20]) + 300_000)
     p = peer([HEADER, *map(bytes, raw)])
     rec, msgs, src = _read_all(p.url)
-    want = concat([pk[0], np.delete(pk[2], 10), *pk[3:]])
+    want = concat([pk[0], np.delete(pk[2], 10), np.delete(pk[3], 20), *pk[4:]])
     np.testing.assert_array_equal(rec, want)
-    assert src.stats.packets_corrupt == 1 and src.stats.events_bad_time == 1
-    assert any("skipped 1 corrupt packets" in m for m in msgs) and any("timestamp more than" in m for m in msgs)
+    assert src.stats.packets_corrupt == 1 and src.stats.events_bad_time == 2
+    assert any("skipped 1 corrupt packets" in m for m in msgs) and any("corrupt timestamp" in m for m in msgs)
 
 
 @pytest.mark.parametrize("head,why", [

@@ -29,6 +29,9 @@ from .source import EventSource, SourceInfo
 
 PACKET_SPAN_US = 1_000_000
 """Events more than this far from their packet's median timestamp are corrupt (dropped and counted)."""
+SPIKE_US = 10_000
+"""An event later than both neighbours by more than this (a packet is time-sorted) is corrupt too."""
+
 
 def _dv_message(exc: Exception) -> str:
     """The first meaningful line of a dv-processing (C++/boost) error."""
@@ -46,10 +49,12 @@ def _dv_message(exc: Exception) -> str:
 # -- the kernel ---------------------------------------------------------------------------------------------
 
 @njit(cache=True, nogil=True)
-def _convert(ts, xs, ys, ps, width, height, t_lo, t_hi, out_t, out_x, out_y, out_p):  # pragma: no cover
+def _convert(ts, xs, ys, ps, width, height, t_lo, t_hi, spike, out_t, out_x, out_y, out_p):  # pragma: no cover
     """dv packet columns -> EVENT_DTYPE columns in one pass, dropping events outside the sensor.
 
-    Events with a timestamp outside ``[t_lo, t_hi]`` are dropped too. Returns
+    Events with a timestamp outside ``[t_lo, t_hi]`` or later than both
+    neighbours by more than ``spike`` are dropped too (one corrupt timestamp
+    would otherwise push the stream's clock ahead). Returns
     (kept, n_on, t_min, t_max, n_bad_time). Compiled and nogil, so the reader
     thread does not stall the consumer.
     """
@@ -58,13 +63,14 @@ def _convert(ts, xs, ys, ps, width, height, t_lo, t_hi, out_t, out_x, out_y, out
     n_time = 0
     t_min = np.iinfo(np.int64).max
     t_max = np.iinfo(np.int64).min
-    for i in range(ts.shape[0]):
+    n = ts.shape[0]
+    for i in range(n):
         x = xs[i]
         y = ys[i]
         if x < 0 or y < 0 or x >= width or y >= height:
             continue
         t = ts[i]
-        if t < t_lo or t > t_hi:
+        if t < t_lo or t > t_hi or (i + 1 < n and t - spike > ts[i + 1] and (i == 0 or t - spike > ts[i - 1])):
             n_time += 1
             continue
         out_t[k] = t
@@ -90,7 +96,7 @@ def _warm_up() -> None:
     for n in (2, 1):
         a = np.zeros(n, dtype=DV_EVENT)
         ev = np.empty(n, dtype=EVENT_DTYPE)
-        _convert(a["timestamp"], a["x"], a["y"], a["polarity"], 1, 1, 0, 0, ev["t"], ev["x"], ev["y"], ev["p"])
+        _convert(a["timestamp"], a["x"], a["y"], a["polarity"], 1, 1, 0, 0, SPIKE_US, ev["t"], ev["x"], ev["y"], ev["p"])
 
 
 class _Url(str):
@@ -119,8 +125,9 @@ class LiveStats(StreamStats):
     def warn(self, source: str = "stream") -> None:
         super().warn(source)
         if self.events_bad_time:
-            warnings.warn(f"{source}: dropped {self.events_bad_time} events with a timestamp more than "
-                          f"{PACKET_SPAN_US / 1e6:g} s from their packet's (corrupt)", DataWarning, stacklevel=3)
+            warnings.warn(f"{source}: dropped {self.events_bad_time} events with a corrupt timestamp (more than "
+                          f"{PACKET_SPAN_US / 1e6:g} s from their packet's median, or ahead of both "
+                          f"neighbours)", DataWarning, stacklevel=3)
         if self.packets_corrupt:
             warnings.warn(f"{source}: skipped {self.packets_corrupt} corrupt packets (first: {self.corrupt_reason})",
                           DataWarning, stacklevel=3)
@@ -276,7 +283,7 @@ class LiveEventSource(EventSource):
         ev = np.empty(a.shape[0], dtype=EVENT_DTYPE)
         mid = int(np.median(a["timestamp"])) if a.shape[0] > 2 else int(a["timestamp"][0]) if a.shape[0] else 0
         n, n_on, t_min, t_max, n_time = _convert(a["timestamp"], a["x"], a["y"], a["polarity"], self.width,
-                                                 self.height, mid - PACKET_SPAN_US, mid + PACKET_SPAN_US,
+                                                 self.height, mid - PACKET_SPAN_US, mid + PACKET_SPAN_US, SPIKE_US,
                                                  ev["t"], ev["x"], ev["y"], ev["p"])
         n_bad = int(a.shape[0]) - int(n) - int(n_time)
         if n < a.shape[0]:
