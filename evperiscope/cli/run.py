@@ -97,18 +97,18 @@ def _open(args):
     try:
         cam, cam_from = _camera(args, src)
         info = src.quick_info()  # time range from the file's summary: no scan of the events before the run
+        if info.width and info.height and (info.width, info.height) != (cam.width, cam.height):
+            if args.calib:
+                raise CalibrationError(f"calibration is {cam.width}x{cam.height} but the recording's sensor is "
+                                       f"{info.width}x{info.height}")
+            cam_from += f" (its model scaled from {cam.width}x{cam.height} to the sensor's " \
+                        f"{info.width}x{info.height}; give --calib for this camera's own)"
+            cam = cam.with_size(info.width, info.height)
     except BaseException:
         src.close()
         raise
     if not live:
         src.close()  # a live source stays connected: what arrives before the run starts is not lost
-    if info.width and info.height and (info.width, info.height) != (cam.width, cam.height):
-        if args.calib:
-            raise CalibrationError(f"calibration is {cam.width}x{cam.height} but the recording's sensor is "
-                                   f"{info.width}x{info.height}")
-        cam_from += f" (its model scaled from {cam.width}x{cam.height} to the sensor's {info.width}x{info.height}; " \
-                    "give --calib for this camera's own)"
-        cam = cam.with_size(info.width, info.height)
     return src, info, cfg, cam, cam_from
 
 
@@ -178,8 +178,16 @@ def _observers_and_controller(args, cfg, cam, control):
     return observers, CommandPreview(cfg)
 
 
-def _runner(args, src, info, cfg, cam, cam_from):
-    """The Runner the flags ask for over the opened ``src`` (and the attitude input to close after it)."""
+def main(args) -> int:
+    src, info, cfg, cam, cam_from = _open(args)
+    try:
+        return _run(args, src, info, cfg, cam, cam_from)
+    finally:
+        if getattr(src, "connected", False):
+            src.close()  # a live source left connected by an error before its run
+
+
+def _run(args, src, info, cfg, cam, cam_from) -> int:
     from ..errors import InputError
     from ..pipeline import Pipeline
     from ..runtime import RunControl, Runner, read_ground_truth
@@ -208,16 +216,6 @@ def _runner(args, src, info, cfg, cam, cam_from):
     runner = Runner(src, pipeline, observers, control=control, realtime=args.realtime or args.tune,
                     t_start_us=t_start, t_end_us=t_end, ground_truth=gt, name=Path(args.source).name,
                     progress=not args.no_progress and sys.stderr.isatty(), attitude=attitude, controller=preview)
-    return runner, attitude
-
-
-def main(args) -> int:
-    src, info, cfg, cam, cam_from = _open(args)
-    try:
-        runner, attitude = _runner(args, src, info, cfg, cam, cam_from)
-    except BaseException:
-        src.close()  # a live source is still connected
-        raise
     try:
         summary = runner.run()
     finally:
