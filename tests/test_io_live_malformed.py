@@ -245,6 +245,19 @@ def test_reconnect_after_a_stall_continues_the_stream(peer):
     assert any(m.endswith("reconnected") for m in msgs), msgs
 
 
+@pytest.mark.parametrize("argv,says", [
+    (["run", str(ROOT / "recordings" / "hover-2m_0.2s.mcap"), "--stall-s", "1"], "apply to a dv://HOST:PORT source"),
+    (["run", "dv://127.0.0.1:9", "--stall-s", "0"], "stall timeout must be a positive number"),
+    (["run", "dv://127.0.0.1:9", "--stall-s", "nan"], "stall timeout must be a positive number"),
+])
+def test_live_options_are_checked(capsys, argv, says):
+    from evperiscope.cli.main import main
+
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip()
+    assert says in err and "\n" not in err, err
+
+
 # -- `evperiscope run dv://...` in a subprocess ---------------------------------------------------------------
 
 def _flood(seconds: float, per: int = 2000):
