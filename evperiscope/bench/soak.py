@@ -159,7 +159,8 @@ def soak(minutes: float = 30.0, recording: str | Path | None = None, warmup_s: f
     out = Path(out_dir or tmp.name)
     out.mkdir(parents=True, exist_ok=True)
     server = ReplayServer(ev, w, h, seconds)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(_ROOT), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+    paths = [str(_ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(paths))  # the run uses this very package
     log = open(out / "run.log", "w+")
     cmd = [sys.executable, "-m", "evperiscope", "run", server.url, "--rrd", str(out / "soak.rrd"), "--serve",
            "--no-progress"]

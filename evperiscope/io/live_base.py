@@ -96,7 +96,8 @@ def _warm_up() -> None:
     for n in (2, 1):
         a = np.zeros(n, dtype=DV_EVENT)
         ev = np.empty(n, dtype=EVENT_DTYPE)
-        _convert(a["timestamp"], a["x"], a["y"], a["polarity"], 1, 1, 0, 0, SPIKE_US, ev["t"], ev["x"], ev["y"], ev["p"])
+        _convert(a["timestamp"], a["x"], a["y"], a["polarity"], 1, 1, 0, 0, SPIKE_US,
+                 ev["t"], ev["x"], ev["y"], ev["p"])
 
 
 class _Url(str):
@@ -105,6 +106,7 @@ class _Url(str):
     @property
     def name(self) -> str:
         return str(self)
+
 
 # -- the queue and the stream ------------------------------------------------------------------------------
 
@@ -118,7 +120,7 @@ class LiveStats(StreamStats):
     events_dropped: int = 0  # dropped by the latency policy / queue cap
     max_backlog_ms: float = 0.0  # largest event-time span waiting in the queue
     max_latency_ms: float | None = None
-    events_bad_time: int = 0  # timestamps far from their packet's median (corrupt)
+    events_bad_time: int = 0  # corrupt timestamps: far from their packet's median or ahead of both neighbours
     packets_corrupt: int = 0  # well-framed packets whose contents could not be decoded (skipped)
     corrupt_reason: str = ""  # why the first of them could not
 
@@ -165,7 +167,7 @@ class LiveEventSource(EventSource):
         self.poll_interval_s = float(poll_interval_s)
         self.camera_name = ""
         self.stats = LiveStats(max_latency_ms=self.max_latency_ms)
-        self.stop_reason: str | None = None  # closed, disconnected, interrupted, t_end, error: ...
+        self.stop_reason: str | None = None  # closed, disconnected, interrupted, t_end, stalled: ..., error: ...
         self._handle = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -197,7 +199,7 @@ class LiveEventSource(EventSource):
     # -- subclass hook
     @abc.abstractmethod
     def _connect(self):
-        """Return (dv input, width, height, camera name); raise InputError with one clear line."""
+        """Return (input, width, height, camera name); raise InputError with one clear line."""
 
     # -- lifecycle
     def open(self) -> None:
