@@ -2,7 +2,7 @@
 
 The writer process (``_WRITER``) loads a seeded event set from a .npy file,
 listens on 127.0.0.1, prints READY, waits for "go" on stdin (sent once the
-source is connected: the source's header probe is a short extra connection),
+source is connected: a NetworkWriter sends only to the clients it has),
 writes the batches and then either exits (the writer disconnects) or, with
 ``hold``, waits for stdin to close.
 """
