@@ -296,3 +296,22 @@ def test_a_config_submitted_before_a_step_applies_to_the_stepped_window():
     assert ctl.wait_turn() is False
     assert ctl.take_config() is cfg
     assert ctl.wait_turn() is True  # the step
+
+
+def test_run_stats_timings_stay_bounded_on_a_long_run():
+    """A live run's per-stage timings: exact median below the cap, a bounded sample above it."""
+    import numpy as np
+
+    from evperiscope.runtime.runner import _Reservoir
+
+    short = _Reservoir(cap=1000)
+    vals = np.random.default_rng(1).exponential(1.0, 999)
+    for v in vals:
+        short.add(float(v))
+    assert short.median() == float(np.median(vals))
+    long = _Reservoir(cap=1000)
+    vals = np.random.default_rng(2).exponential(1.0, 50_000)
+    for v in vals:
+        long.add(float(v))
+    assert long.n == 50_000 and long.values.shape == (1000,)
+    assert abs(long.median() - np.log(2)) < 0.1  # the exponential's median, from the sample

@@ -21,6 +21,29 @@ from .sources import RecordingSource
 from .warmup import warm_up
 
 
+class _Reservoir:
+    """A uniform sample of at most ``cap`` values (all of them below ``cap``): a long live run's
+    timings in bounded memory; the median is exact up to ``cap`` windows (about 5 min of 5 ms windows)."""
+
+    def __init__(self, cap: int = 1 << 16, seed: int = 0) -> None:
+        self.values = np.empty(cap)
+        self.n = 0
+        self.rng = np.random.default_rng(seed)
+
+    def add(self, v: float) -> None:
+        cap = self.values.shape[0]
+        if self.n < cap:
+            self.values[self.n] = v
+        else:
+            j = int(self.rng.integers(0, self.n + 1))
+            if j < cap:
+                self.values[j] = v
+        self.n += 1
+
+    def median(self) -> float:
+        return float(np.median(self.values[:min(self.n, self.values.shape[0])]))
+
+
 @dataclass
 class RunStats(Observer):
     """Counts and per-stage timings of a run (the summary ``Runner.run`` returns)."""
@@ -30,7 +53,7 @@ class RunStats(Observer):
     valid_poses: int = 0
     t_first_us: int | None = None
     t_last_us: int | None = None
-    stage_ms: dict[str, list[float]] = field(default_factory=dict)
+    stage_ms: dict[str, _Reservoir] = field(default_factory=dict)
 
     def on_window(self, frame) -> None:
         win, res = frame.window, frame.result
@@ -40,10 +63,13 @@ class RunStats(Observer):
         self.t_first_us = win.t0_us if self.t_first_us is None else self.t_first_us
         self.t_last_us = win.t1_us
         for k, v in res.timings_ms.items():
-            self.stage_ms.setdefault(k, []).append(v)
+            r = self.stage_ms.get(k)
+            if r is None:
+                r = self.stage_ms[k] = _Reservoir()
+            r.add(v)
 
     def summary(self, wall_s: float) -> dict:
-        med = {k: float(np.median(v)) for k, v in self.stage_ms.items() if v}
+        med = {k: r.median() for k, r in self.stage_ms.items() if r.n}
         return {"windows": self.windows, "events": self.events, "valid_poses": self.valid_poses,
                 "valid_fraction": self.valid_poses / self.windows if self.windows else 0.0,
                 "t_first_us": self.t_first_us, "t_last_us": self.t_last_us, "wall_s": wall_s,
