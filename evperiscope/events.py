@@ -25,6 +25,23 @@ EVENT_DTYPE = np.dtype([("x", "<u2"), ("y", "<u2"), ("t", "<i8"), ("p", "i1")])
 """x, y uint16; t int64 microseconds; p int8 (1 ON, 0 OFF)."""
 
 
+MAX_SENSOR_PX = 8192
+"""Largest sensor width or height accepted from a file, a message or a calibration (pixels)."""
+
+
+def check_sensor_size(width, height, where: str) -> None:
+    """Raise InputError naming ``where`` unless ``width`` x ``height`` is within :data:`MAX_SENSOR_PX`.
+
+    A size read from a header is checked before anything is allocated from it; 0 (unknown) passes.
+    """
+    for name, v in (("width", width), ("height", height)):
+        if v is None:
+            continue
+        if v < 0 or v > MAX_SENSOR_PX:
+            raise InputError(f"{where}: sensor {name} {v} is outside 0..{MAX_SENSOR_PX} pixels "
+                             f"(sensor {width}x{height})")
+
+
 def empty_events(n: int = 0) -> np.ndarray:
     """An uninitialised event array of length ``n``."""
     return np.empty(n, dtype=EVENT_DTYPE)

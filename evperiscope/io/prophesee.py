@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..events import EVENT_DTYPE
+from ..events import EVENT_DTYPE, check_sensor_size
 from . import codecs
 from ._stream import finish_stream, scan_counts, warn
 from .source import EventSource, SourceInfo
@@ -141,9 +141,11 @@ class RawEventSource(EventSource):
         self.t0_us = int(t0) if t0.lstrip("-").isdigit() else 0  # written by our RawWriter
         word = 4 if enc == "evt2" else 2
         self._trailing = (self._size - self._offset) % word
-        if w is None:
+        if w is None or h is None:
             w, h = self._scan_size()
+            check_sensor_size(w, h, f"{self.path}: largest event address")
             warn(f"{self.path.name}: header has no sensor size; using {w}x{h} from the largest address")
+        check_sensor_size(w, h, f"{self.path}: header")
         self.width, self.height = int(w), int(h)
 
     def _scan_size(self) -> tuple[int, int]:

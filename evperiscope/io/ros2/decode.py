@@ -7,7 +7,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from ...errors import InputError
-from ...events import clip_to_sensor, concat
+from ...events import check_sensor_size, clip_to_sensor, concat
 from .. import cdr
 from ..source import EventSource, TopicInfo
 from .bag import _topics_line
@@ -84,6 +84,7 @@ class BagEventSource(EventSource):
         try:
             for _, _, rec_ns, data in first:
                 w, h = decoder.sensor_size(data)
+                check_sensor_size(w, h, f"{self.path}: topic {self.topic}: first event message")
                 self.width, self.height = w or None, h or None
                 if self.msgtype in EVENT_ARRAY_TYPES:
                     t0 = first_event_us(data)
