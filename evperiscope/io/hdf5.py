@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..events import EVENT_DTYPE, clip_to_sensor
+from ..events import EVENT_DTYPE, check_sensor_size, clip_to_sensor
 from ._stream import finish_stream, scan_counts, warn
 from .source import EventSource, SourceInfo
 
@@ -159,6 +159,8 @@ class Hdf5EventSource(EventSource):
             if missing:
                 raise InputError(f"{self.path}: no event datasets {', '.join(missing)} in group "
                                  f"'{g.name}' (expected events/x, events/y, events/t, events/p)")
+            for key, d in ds.items():
+                self._check_dataset(key, d)
             n = min(int(d.shape[0]) for d in ds.values())
             if len({int(d.shape[0]) for d in ds.values()}) > 1:
                 warn(f"{self.path.name}: event datasets differ in length; using the shortest ({n})")
@@ -175,8 +177,23 @@ class Hdf5EventSource(EventSource):
             raise InputError(f"{self.path}: unreadable HDF5 structure ({str(exc).split('(')[-1].rstrip(')')})") from None
         if w is None or h is None:
             w, h = self._scan_size()
+            check_sensor_size(w, h, f"{self.path}: largest event address")
             warn(f"{self.path.name}: no width/height attributes; using {w}x{h} from the largest address")
-        self.width, self.height = int(np.asarray(w).ravel()[0]), int(np.asarray(h).ravel()[0])
+        self.width, self.height = self._size_attr(w, "width"), self._size_attr(h, "height")
+        check_sensor_size(self.width, self.height, f"{self.path}: width/height attributes")
+
+    def _size_attr(self, v, name: str) -> int:
+        """A ``width`` / ``height`` attribute as a non-negative integer (one clear error otherwise)."""
+        a = np.asarray(v)
+        if a.size != 1 or a.dtype.kind not in "iuf" or not np.isfinite(a).all() or float(a.ravel()[0]) % 1:
+            raise InputError(f"{self.path}: attribute {name} must be one integer, got {v!r}")
+        return int(a.ravel()[0])
+
+    def _check_dataset(self, key: str, d) -> None:
+        """Refuse an event dataset that is not a 1-D array of numbers before reading from it."""
+        if d.ndim != 1 or d.dtype.kind not in "biuf":
+            raise InputError(f"{self.path}: dataset {d.name} must be a 1-D numeric array, got "
+                             f"{d.dtype} of shape {d.shape}")
 
     def _valid_rows(self, d) -> int:
         """Rows of dataset ``d`` whose bytes lie inside the real (truncated) file."""
@@ -199,9 +216,18 @@ class Hdf5EventSource(EventSource):
         mx = my = 0
         for i in range(0, self.n_rows, self.chunk_events):
             j = min(self.n_rows, i + self.chunk_events)
-            mx = max(mx, int(self._ds["x"][i:j].max(initial=0)))
-            my = max(my, int(self._ds["y"][i:j].max(initial=0)))
+            mx = max(mx, int(self._rows("x", i, j).max(initial=0)))
+            my = max(my, int(self._rows("y", i, j).max(initial=0)))
         return mx + 1, my + 1
+
+    def _rows(self, key: str, i: int, j: int | None = None) -> np.ndarray:
+        """Rows ``[i, j)`` (or row ``i``) of one event dataset; HDF5's own read errors become InputError."""
+        d = self._ds[key]
+        try:
+            return d[i] if j is None else d[i:j]
+        except (OSError, RuntimeError, ValueError, TypeError) as exc:
+            detail = str(exc).split("(")[-1].rstrip(")") or type(exc).__name__
+            raise InputError(f"{self.path}: damaged HDF5 data in {d.name} near row {i} ({detail})") from None
 
     def close(self) -> None:
         if self._f is not None:
@@ -214,24 +240,23 @@ class Hdf5EventSource(EventSource):
     # ------------------------------------------------------------ reading
     def _read(self, i: int, j: int) -> np.ndarray:
         ev = np.empty(j - i, dtype=EVENT_DTYPE)
-        ev["x"] = self._ds["x"][i:j]
-        ev["y"] = self._ds["y"][i:j]
-        ev["t"] = self._ds["t"][i:j]
-        p = self._ds["p"][i:j]
+        ev["x"] = self._rows("x", i, j)
+        ev["y"] = self._rows("y", i, j)
+        ev["t"] = self._rows("t", i, j)
+        p = self._rows("p", i, j)
         ev["p"] = p > 0
         return ev
 
     def _bisect(self, t_us: int) -> int:
         """First row with t >= t_us, assuming t is (mostly) sorted."""
         lo, hi = 0, self.n_rows
-        d = self._ds["t"]
         while hi - lo > 4096:
             mid = (lo + hi) // 2
-            if int(d[mid]) < t_us:
+            if int(self._rows("t", mid)) < t_us:
                 lo = mid
             else:
                 hi = mid
-        block = d[lo:hi]
+        block = self._rows("t", lo, hi)
         return lo + int(np.searchsorted(block, t_us, side="left"))
 
     def _raw_chunks(self, start_row: int = 0, bar=None) -> Iterator[np.ndarray]:
