@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import CalibrationError
+from .events import MAX_SENSOR_PX
 
 DVXPLORER_MICRO_K = ((356.660, 0.0, 304.838), (0.0, 356.958, 211.372), (0.0, 0.0, 1.0))
 DVXPLORER_MICRO_D = (-0.0822, 0.0, 0.0, 0.0)
@@ -44,18 +45,21 @@ class CameraModel:
     name: str = "DVXplorerMicro"
 
     def __post_init__(self) -> None:
-        K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
-        D = np.asarray(self.D, dtype=np.float64).ravel()
+        K = _numbers(self.K, "camera_matrix", (9,)).reshape(3, 3)
+        D = _numbers(self.D, "distortion_coefficients")
         object.__setattr__(self, "K", K)
         object.__setattr__(self, "D", D)
+        object.__setattr__(self, "width", _image_size(self.width, "image_width"))
+        object.__setattr__(self, "height", _image_size(self.height, "image_height"))
         if self.model not in ("pinhole", "fisheye"):
             raise CalibrationError(f"camera model must be 'pinhole' or 'fisheye', got {self.model!r}")
         if not (np.all(np.isfinite(K)) and np.all(np.isfinite(D))):
             raise CalibrationError("calibration contains NaN or infinite values")
         if K[0, 0] <= 0 or K[1, 1] <= 0:
             raise CalibrationError(f"focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-        if self.width <= 0 or self.height <= 0:
-            raise CalibrationError(f"image size must be positive, got {self.width}x{self.height}")
+        if np.any(np.abs(K[[1, 2, 2], [0, 0, 1]]) > 1e-9) or abs(K[2, 2] - 1.0) > 1e-9:
+            raise CalibrationError("camera_matrix must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got "
+                                   f"{K.tolist()}")
         if self.model == "fisheye" and D.size != 4:
             raise CalibrationError(f"fisheye model needs 4 coefficients, got {D.size}")
         if self.model == "pinhole" and D.size not in (0, 4, 5, 8, 12, 14):
@@ -211,6 +215,32 @@ class CameraModel:
                 "model": self.model, "name": self.name}
 
 
+def _numbers(values, name: str, counts: tuple[int, ...] | None = None) -> np.ndarray:
+    """``values`` as a flat float64 array, refusing text, booleans and (with ``counts``) other lengths."""
+    try:
+        a = np.asarray(values)
+        if a.ndim == 0 or (a.dtype.kind not in "iuf" and a.size):
+            raise TypeError
+        if a.dtype.kind == "O" or isinstance(values, (list, tuple)):
+            items = np.asarray(values, dtype=object).ravel()
+            if any(isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.number)) for v in items):
+                raise TypeError
+        a = a.astype(np.float64).ravel()
+    except (TypeError, ValueError):
+        raise CalibrationError(f"{name} must be a list of numbers, got {values!r}"[:200]) from None
+    if counts is not None and a.size not in counts:
+        raise CalibrationError(f"{name} must hold {' or '.join(map(str, counts))} numbers, got {a.size}")
+    return a
+
+
+def _image_size(v, name: str) -> int:
+    """An image width / height: a positive integer up to MAX_SENSOR_PX (an integral float is accepted)."""
+    ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+    if not ok or not np.isfinite(v) or v != int(v) or not 0 < v <= MAX_SENSOR_PX:
+        raise CalibrationError(f"{name} must be an integer in 1..{MAX_SENSOR_PX}, got {v!r}")
+    return int(v)
+
+
 def default_camera() -> CameraModel:
     """The real DVXplorer Micro calibration (facts.md)."""
     return CameraModel()
@@ -224,9 +254,14 @@ def load_calibration(path: str | Path) -> CameraModel:
     if not path.is_file():
         raise CalibrationError(f"calibration file not found: {path}")
     text = path.read_text(errors="replace")
-    if path.suffix.lower() in (".yaml", ".yml") and "%YAML" not in text[:20] and "camera_matrix" in text:
-        return _from_ros_yaml(path, text)
-    return _from_opencv_storage(path)
+    try:
+        if path.suffix.lower() in (".yaml", ".yml") and "%YAML" not in text[:20] and "camera_matrix" in text:
+            return _from_ros_yaml(path, text)
+        return _from_opencv_storage(path)
+    except CalibrationError as exc:
+        if str(exc).startswith(str(path)):
+            raise
+        raise CalibrationError(f"{path}: {exc}") from None
 
 
 def _from_opencv_storage(path: Path) -> CameraModel:
@@ -251,36 +286,57 @@ def _from_opencv_storage(path: Path) -> CameraModel:
                     break
         if node is None:
             raise CalibrationError(f"{path}: no camera node (a child holding 'camera_matrix') in the calibration")
-        K = node.getNode("camera_matrix").mat()
-        dnode = node.getNode("distortion_coefficients")
-        D = dnode.mat() if not dnode.empty() else np.zeros(4)
-        if K is None or np.asarray(K).size != 9:
+        K = _mat_node(node, "camera_matrix", path)
+        if K is None:
             raise CalibrationError(f"{path}: camera_matrix is not a 3x3 matrix")
-        D = np.zeros(0) if D is None else np.asarray(D, dtype=float).ravel()
-        width = _int_node(node, "image_width", root)
-        height = _int_node(node, "image_height", root)
-        fish = root.getNode("use_fisheye_model")
-        if fish.empty():
-            fish = node.getNode("use_fisheye_model")
-        use_fisheye = (not fish.empty()) and bool(int(fish.real())) if not fish.empty() else False
+        D = _mat_node(node, "distortion_coefficients", path)
+        D = np.zeros(4) if D is None else D
+        width = _num_node(node, "image_width", root, path, 640)
+        height = _num_node(node, "image_height", root, path, 480)
+        fish = _num_node(root, "use_fisheye_model", node, path, 0)
+        if fish not in (0, 1):
+            raise CalibrationError(f"{path}: use_fisheye_model must be 0 or 1, got {fish!r}")
+        use_fisheye = fish == 1
         name = node.name() if node is not root else path.stem
     finally:
         fs.release()
+    K = _numbers(K, "camera_matrix", (9,))
+    D = _numbers(D, "distortion_coefficients")
+    width, height = _image_size(width, "image_width"), _image_size(height, "image_height")
     if use_fisheye:
         D = np.pad(D, (0, max(0, 4 - D.size)))[:4] if D.size <= 4 else D[:4]
-    return CameraModel(width, height, np.asarray(K, dtype=float), D, "fisheye" if use_fisheye else "pinhole", name)
+    return CameraModel(width, height, K, D, "fisheye" if use_fisheye else "pinhole", name)
 
 
-def _int_node(node, key: str, root) -> int:
+def _mat_node(node, key: str, path: Path):
+    """The matrix under ``key`` (None when absent); a node that is not a numeric matrix is an error."""
+    import cv2
+
     n = node.getNode(key)
     if n.empty():
-        n = root.getNode(key)
+        return None
+    try:
+        m = n.mat()
+    except (cv2.error, SystemError):
+        m = None
+    if m is None:
+        raise CalibrationError(f"{path}: {key} is not a numeric matrix")
+    return m
+
+
+def _num_node(node, key: str, other, path: Path, default):
+    """The number under ``key`` in ``node`` (else in ``other``, else ``default``); text is an error."""
+    n = node.getNode(key)
     if n.empty():
-        return 640 if key == "image_width" else 480
+        n = other.getNode(key)
+    if n.empty():
+        return default
+    if not (n.isInt() or n.isReal()):
+        raise CalibrationError(f"{path}: {key} must be a number")
     v = n.real()
     if not np.isfinite(v):
-        raise CalibrationError(f"{key} is not finite")
-    return int(v)
+        raise CalibrationError(f"{path}: {key} is not finite")
+    return int(v) if v == int(v) else v
 
 
 def _from_ros_yaml(path: Path, text: str) -> CameraModel:
@@ -290,25 +346,30 @@ def _from_ros_yaml(path: Path, text: str) -> CameraModel:
         d = yaml.safe_load(text)
     except yaml.YAMLError as exc:
         raise CalibrationError(f"{path}: invalid YAML ({exc.__class__.__name__})") from None
+    if not isinstance(d, dict):
+        raise CalibrationError(f"{path}: expected a camera_info YAML mapping")
     try:
-        K = np.asarray(d["camera_matrix"]["data"], dtype=float)
-        D = np.asarray(d.get("distortion_coefficients", {}).get("data", []), dtype=float)
+        K = d["camera_matrix"]["data"]
+        dist = d.get("distortion_coefficients") or {}
+        D = dist.get("data", []) if isinstance(dist, dict) else dist
         model = str(d.get("distortion_model", "plumb_bob"))
-        return from_camera_info(int(d["image_width"]), int(d["image_height"]), K, D, model,
-                                str(d.get("camera_name", path.stem)))
+        width, height = d["image_width"], d["image_height"]
     except (KeyError, TypeError) as exc:
         raise CalibrationError(f"{path}: camera_info YAML lacks {exc}") from None
+    return from_camera_info(_image_size(width, "image_width"), _image_size(height, "image_height"),
+                            _numbers(K, "camera_matrix.data", (9,)), _numbers(D, "distortion_coefficients.data"),
+                            model, str(d.get("camera_name", path.stem)))
 
 
 def from_camera_info(width: int, height: int, K, D, distortion_model: str = "plumb_bob",
                      name: str = "camera") -> CameraModel:
     """Build a camera from ``sensor_msgs/CameraInfo`` fields (k, d, distortion_model)."""
-    dm = distortion_model.lower()
+    dm = str(distortion_model).lower()
     model = "fisheye" if dm in ("equidistant", "fisheye", "kannala_brandt") else "pinhole"
-    D = np.asarray(D, dtype=float).ravel()
+    D = _numbers(D, "distortion coefficients (d)")
     if model == "pinhole" and D.size not in (0, 4, 5, 8, 12, 14):
         D = np.pad(D, (0, 5 - D.size))[:5] if D.size < 5 else D[:8]
-    return CameraModel(int(width), int(height), np.asarray(K, dtype=float).reshape(3, 3), D, model, name)
+    return CameraModel(width, height, _numbers(K, "camera matrix (k)", (9,)), D, model, name)
 
 
 def write_opencv_xml(cam: CameraModel, path: str | Path, node_name: str = "DVXplorerM_DXU00051") -> None:
