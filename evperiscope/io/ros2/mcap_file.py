@@ -13,11 +13,14 @@ from collections import deque
 from collections.abc import Iterator
 from pathlib import Path
 
+from ...errors import InputError
 from ..source import TopicInfo
 from .messages import normalize_type
 
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+MAX_CHUNK_BYTES = 256 << 20
+"""Largest uncompressed chunk accepted (bytes): a larger claimed size is damage, refused before allocating."""
 
 
 _REC = struct.Struct("<BQ")  # record opcode, length
@@ -64,15 +67,31 @@ def _ignore(_rec) -> None:
 
 
 def _decompress(chunk) -> bytes:
-    """The records of an MCAP chunk, decompressed (zstd and lz4 release the GIL)."""
+    """The records of an MCAP chunk, decompressed (zstd and lz4 release the GIL).
+
+    A claimed size over :data:`MAX_CHUNK_BYTES` (the chunk's or the zstd frame's) and a decoder's
+    failure raise ValueError before anything that large is allocated.
+    """
+    size = int(chunk.uncompressed_size)
+    if size > MAX_CHUNK_BYTES:
+        raise ValueError(f"MCAP chunk claims {size} uncompressed bytes (cap {MAX_CHUNK_BYTES})")
     if chunk.compression == "zstd":
         import zstandard
 
-        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+        try:
+            framed = zstandard.frame_content_size(chunk.data)
+            if framed > MAX_CHUNK_BYTES:
+                raise ValueError(f"zstd frame claims {framed} bytes (cap {MAX_CHUNK_BYTES})")
+            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=size)
+        except zstandard.ZstdError as exc:
+            raise ValueError(f"damaged zstd chunk ({exc})") from None
     elif chunk.compression == "lz4":
         import lz4.frame
 
-        data = lz4.frame.decompress(chunk.data)
+        try:
+            data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=size)
+        except RuntimeError as exc:
+            raise ValueError(f"damaged lz4 chunk ({exc})") from None
     elif chunk.compression == "":
         data = chunk.data
     else:
@@ -107,7 +126,8 @@ def _read_ahead(records, workers: int, depth: int = 4):
 
 
 class _LimitedReader:
-    """A read-only view of a file up to ``end`` (the last complete record of a truncated MCAP)."""
+    """A read-only view of a file up to ``end`` (the file size, or the last complete record of a
+    truncated MCAP): a length field that claims more than is left reads only what is left."""
 
     def __init__(self, fh, end: int) -> None:
         self._fh = fh
@@ -121,6 +141,12 @@ class _LimitedReader:
 
     def tell(self) -> int:
         return self._fh.tell()
+
+    def seek(self, off: int, whence: int = 0) -> int:
+        return self._fh.seek(off, whence)
+
+    def seekable(self) -> bool:
+        return self._fh.seekable()
 
     def readable(self) -> bool:
         return True
@@ -174,10 +200,21 @@ class _McapFile:
 
                 try:
                     with open(self.path, "rb") as fh:
-                        self._summary = make_reader(fh).get_summary()
+                        self._summary = make_reader(_LimitedReader(fh, self.size)).get_summary()
                 except Exception:  # noqa: BLE001 - any failure means: no usable summary, scan instead
                     self._summary = None
+                if self._summary is not None and not self._sane_index(self._summary):
+                    self._summary = None
         return self._summary
+
+    def _sane_index(self, summary) -> bool:
+        """True when every chunk index points inside the file at a chunk of a bounded size."""
+        for ci in summary.chunk_indexes:
+            if (ci.chunk_start_offset < len(MCAP_MAGIC) or ci.chunk_length < 9
+                    or ci.chunk_start_offset + ci.chunk_length > self.size
+                    or ci.uncompressed_size > MAX_CHUNK_BYTES):
+                return False
+        return True
 
     def _summary_topics(self) -> list[TopicInfo] | None:
         summary = self.summary()
@@ -281,7 +318,7 @@ class _McapFile:
         except ImportError:  # pragma: no cover
             pass
         with open(self.path, "rb") as raw:
-            fh = raw if self.valid_end >= self.size else _LimitedReader(raw, self.valid_end)
+            fh = _LimitedReader(raw, self.valid_end)
             records = StreamReader(fh, skip_magic=False, emit_chunks=True).records
             if workers > 1 and self.valid_end >= self.size:
                 records = _read_ahead(records, int(workers))
@@ -348,23 +385,48 @@ class _McapFile:
         total = sum(ci.uncompressed_size for ci in holding) * share[0] / max(share[1], 1)
         return {"head": head, "tail": tail, "n_messages": n_msgs, "bytes_total": total}
 
-    def _seek_messages(self, topics: set[str] | None, start_ns: int):
-        from mcap.reader import make_reader
+    def _read_chunk(self, ci) -> list[tuple[int, int, memoryview]]:
+        """The message records of the chunk a (sane) chunk index points at; ValueError when damaged."""
+        from io import BytesIO
 
-        fh = open(self.path, "rb")
+        from mcap.data_stream import ReadDataStream
+        from mcap.exceptions import McapError
+        from mcap.records import Chunk
+
+        with open(self.path, "rb") as fh:
+            fh.seek(ci.chunk_start_offset)
+            rec = fh.read(ci.chunk_length)
+        op, length = _REC.unpack_from(rec, 0)
+        if op != 0x06 or 9 + length > len(rec):
+            raise ValueError("chunk index does not point at a chunk")
         try:
-            reader = make_reader(fh)
-            summary = reader.get_summary()
-            if summary is None or not summary.chunk_indexes:
-                fh.close()
-                return None
-        except Exception:  # noqa: BLE001 - no usable index: fall back to streaming
-            fh.close()
+            chunk = Chunk.read(ReadDataStream(_LimitedReader(BytesIO(rec[9:9 + length]), length)))
+        except (McapError, struct.error, EOFError, UnicodeDecodeError) as exc:
+            raise ValueError(f"damaged MCAP chunk at byte {ci.chunk_start_offset} ({exc})") from None
+        return _chunk_messages(chunk, _ignore, _ignore)
+
+    def _seek_messages(self, topics: set[str] | None, start_ns: int):
+        """Messages logged at or after ``start_ns`` through the chunk index, one chunk in memory at a
+        time (the chunks in index order, each chunk's messages in file order); None without an index."""
+        summary = self.summary()
+        if summary is None or not summary.chunk_indexes:
             return None
+        ids = None if topics is None else {cid for cid, ch in summary.channels.items() if ch.topic in topics}
+        names = {cid: (ch.topic, normalize_type(summary.schemas[ch.schema_id].name)
+                       if ch.schema_id in summary.schemas else "") for cid, ch in summary.channels.items()}
 
         def gen():
-            with fh:
-                for schema, channel, msg in reader.iter_messages(topics=None if topics is None else list(topics),
-                                                                 starting_at=int(start_ns), log_time_order=False):
-                    yield channel.topic, normalize_type(schema.name) if schema else "", msg.log_time, msg.data
+            for ci in summary.chunk_indexes:
+                if ci.message_end_time < start_ns:
+                    continue
+                if ids is not None and ci.message_index_offsets and not ids & set(ci.message_index_offsets):
+                    continue
+                try:
+                    inner = self._read_chunk(ci)
+                except (ValueError, struct.error) as exc:
+                    raise InputError(f"{self.path}: {exc}") from None
+                for cid, log_time, data in inner:
+                    if log_time < start_ns or cid not in names or (ids is not None and cid not in ids):
+                        continue
+                    yield names[cid][0], names[cid][1], log_time, data
         return gen()
