@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import tomllib
 import warnings
 from dataclasses import dataclass, field, fields
@@ -21,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError, DataWarning
-from .geometry import QuadGeometry
+from .geometry import MAX_ROTORS, QuadGeometry
 
 
 def _f(default, unit: str, doc: str, lo: float | None = None, hi: float | None = None):
@@ -124,13 +125,14 @@ class RuntimeConfig:
     chunk_events: int = _f(1_000_000, "events", "reader chunk size", 1000, 100_000_000)
 
 
+# geometry field -> (unit, doc, min, max)
 GEOMETRY_DOCS = {
-    "front_half_span_m": ("m", "lateral distance of each front propeller from the centre line"),
-    "rear_half_span_m": ("m", "lateral distance of each rear propeller from the centre line"),
-    "longitudinal_offset_m": ("m", "forward offset of the front pair, backward of the rear pair"),
-    "prop_radius_m": ("m", "propeller radius"),
-    "n_rotors": ("count", "number of rotors = k of k-means (1 or 2: detection only)"),
-    "mass_kg": ("kg", "take-off mass"),
+    "front_half_span_m": ("m", "lateral distance of each front propeller from the centre line", 0.0, 10.0),
+    "rear_half_span_m": ("m", "lateral distance of each rear propeller from the centre line", 0.0, 10.0),
+    "longitudinal_offset_m": ("m", "forward offset of the front pair, backward of the rear pair", 0.0, 10.0),
+    "prop_radius_m": ("m", "propeller radius", 0.0, 5.0),
+    "n_rotors": ("count", "number of rotors = k of k-means (1 or 2: detection only)", 1, MAX_ROTORS),
+    "mass_kg": ("kg", "take-off mass", 0.0, 1000.0),
 }
 
 
@@ -174,8 +176,8 @@ def field_info(section: str, name: str) -> dict[str, Any]:
     for f in fields(cls):
         if f.name == name:
             if cls is QuadGeometry:
-                unit, doc = GEOMETRY_DOCS[name]
-                return {"unit": unit, "doc": doc, "min": 0.0, "max": None, "default": f.default}
+                unit, doc, lo, hi = GEOMETRY_DOCS[name]
+                return {"unit": unit, "doc": doc, "min": lo, "max": hi, "default": f.default}
             return {**f.metadata, "default": f.default}
     raise ConfigError(f"unknown field {section}.{name}")
 
@@ -184,30 +186,27 @@ def validate_value(section: str, name: str, value: Any) -> Any:
     """Coerce ``value`` to the field's type and check its bounds; raise ConfigError otherwise."""
     info = field_info(section, name)
     default = info["default"]
-    try:
-        if isinstance(default, bool):
-            if isinstance(value, str):
-                value = value.strip().lower() in ("1", "true", "yes", "on")
-            v: Any = bool(value)
-        elif isinstance(default, int):
-            fv = float(value)
-            if not fv.is_integer():
-                raise ConfigError(f"{section}.{name} must be an integer, got {value!r}")
-            v = int(fv)
-        else:
-            v = float(value)
-    except ConfigError:
-        raise  # a ValueError too: keep its own message
-    except (TypeError, ValueError):
-        raise ConfigError(f"{section}.{name} must be a number, got {value!r}") from None
-    if isinstance(v, float) and not math.isfinite(v):
+    is_bool = isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's bool too
+    if isinstance(default, bool):
+        if not is_bool:
+            raise ConfigError(f"{section}.{name} must be true or false, got {value!r}")
+        return bool(value)
+    if is_bool or not isinstance(value, numbers.Real):
+        raise ConfigError(f"{section}.{name} must be a number, got {value!r}")
+    if not math.isfinite(value):
         raise ConfigError(f"{section}.{name} must be finite, got {value!r}")
+    v: Any
+    if isinstance(default, int):
+        if float(value) != int(value):
+            raise ConfigError(f"{section}.{name} must be an integer, got {value!r}")
+        v = int(value)
+    else:
+        v = float(value)
     lo, hi = info.get("min"), info.get("max")
-    if not isinstance(v, bool):
-        if lo is not None and v < lo:
-            raise ConfigError(f"{section}.{name} = {v} is below its minimum {lo} {info['unit']}".rstrip())
-        if hi is not None and v > hi:
-            raise ConfigError(f"{section}.{name} = {v} is above its maximum {hi} {info['unit']}".rstrip())
+    if lo is not None and v < lo:
+        raise ConfigError(f"{section}.{name} = {v} is below its minimum {lo} {info['unit']}".rstrip())
+    if hi is not None and v > hi:
+        raise ConfigError(f"{section}.{name} = {v} is above its maximum {hi} {info['unit']}".rstrip())
     return v
 
 

@@ -14,6 +14,10 @@ import numpy as np
 from .errors import ConfigError
 
 
+MAX_ROTORS = 16
+"""Most rotors a geometry may have (k of k-means)."""
+
+
 @dataclass(frozen=True)
 class QuadGeometry:
     """Propeller layout of an asymmetric quadrotor in its FLU body frame.
@@ -40,8 +44,8 @@ class QuadGeometry:
         vals = (self.front_half_span_m, self.rear_half_span_m, self.longitudinal_offset_m, self.prop_radius_m)
         if not all(np.isfinite(v) and v >= 0 for v in vals) or self.prop_radius_m <= 0:
             raise ConfigError(f"quadrotor geometry must be finite and non-negative, got {vals}")
-        if self.n_rotors < 1:
-            raise ConfigError(f"n_rotors must be at least 1, got {self.n_rotors}")
+        if not 1 <= self.n_rotors <= MAX_ROTORS:
+            raise ConfigError(f"n_rotors must be 1..{MAX_ROTORS}, got {self.n_rotors}")
         if self.n_rotors == 4 and (self.front_half_span_m <= 0 or self.rear_half_span_m <= 0
                                    or self.longitudinal_offset_m <= 0):
             raise ConfigError("a 4-rotor geometry needs positive front/rear half-spans and offset")

@@ -128,7 +128,9 @@ def test_validation_bounds_types_and_nan():
         validate_value("control", "kp_xy", float("nan"))
     with pytest.raises(ConfigError, match="integer"):
         validate_value("geometry", "n_rotors", 3.5)
-    assert validate_value("estimation", "position_only", "yes") is True
+    with pytest.raises(ConfigError, match="true or false"):
+        validate_value("estimation", "position_only", "yes")
+    assert validate_value("estimation", "position_only", True) is True
     assert validate_value("geometry", "n_rotors", 4.0) == 4
     with pytest.raises(ConfigError):
         from_dict({"geometry": {"prop_radius_m": 0.0}})
