@@ -74,16 +74,30 @@ def _camera(args, src):
     return default_camera(), "the default DVXplorer Micro calibration"
 
 
+def _check_flags(args) -> None:
+    """Refuse flag values no run can use before anything is opened: --rotors outside 1..16, a
+    non-finite or negative --start / --end."""
+    import math
+
+    from ..errors import InputError
+    from ..geometry import MAX_ROTORS
+
+    if args.rotors is not None and not 1 <= args.rotors <= MAX_ROTORS:
+        raise InputError(f"--rotors must be 1..{MAX_ROTORS}, got {args.rotors}")
+    for flag, v in (("--start", args.start), ("--end", args.end)):
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise InputError(f"{flag} must be a finite, non-negative number of seconds, got {v}")
+
+
 def _open(args):
     """The source (closed), its quick summary, the config and the camera (with where it came from)."""
     from ..config import load_config
     from ..errors import CalibrationError, InputError
     from ..io.base import open_source
 
+    _check_flags(args)
     cfg = load_config(args.config)
     if args.rotors is not None:
-        if args.rotors < 1:
-            raise InputError(f"--rotors must be at least 1, got {args.rotors}")
         cfg = cfg.replace(geometry={"n_rotors": args.rotors})
     src = open_source(args.source, topic=args.topic)
     with src:
