@@ -8,6 +8,7 @@ ahead in threads (zstd and lz4 release the GIL).
 
 from __future__ import annotations
 
+import os
 import struct
 from collections import deque
 from collections.abc import Iterator
@@ -99,6 +100,13 @@ def _decompress(chunk) -> bytes:
 
         raise UnsupportedCompressionError(chunk.compression)
     return data
+
+
+def _chunk_overruns(raw, pos: int, chunk) -> bool:
+    """True when the chunk record at ``pos`` holds more or less than its record length says (a damaged
+    data length made mcap read past the record, so the records after it cannot be trusted)."""
+    head = os.pread(raw.fileno(), 9, pos)
+    return len(head) < 9 or 40 + len(chunk.compression.encode()) + len(chunk.data) != _REC.unpack(head)[1]
 
 
 def _read_ahead(records, workers: int, depth: int = 4):
@@ -301,7 +309,7 @@ class _McapFile:
         lost = self.size - read_bytes
         avg = read_bytes / max(n_msgs, 1)
         return {"lost_bytes": int(lost), "read_bytes": int(read_bytes), "messages": n_msgs,
-                "est_lost_messages": int(round(lost / avg)) if n_msgs else None}
+                "est_lost_messages": int(round(lost / avg)) if n_msgs and avg >= 31 else None}  # 31: smallest record
 
     def _records(self, workers: int, on_schema, on_channel, damaged: list[int]):
         """``(record, its chunk's message records or None)`` of the file, in order; stops at the first
@@ -320,19 +328,22 @@ class _McapFile:
         with open(self.path, "rb") as raw:
             fh = _LimitedReader(raw, self.valid_end)
             records = StreamReader(fh, skip_magic=False, emit_chunks=True).records
-            if workers > 1 and self.valid_end >= self.size:
-                records = _read_ahead(records, int(workers))
-            else:
-                records = ((r, None) for r in records)
-            pos_ok = 0
+            ahead = workers > 1 and self.valid_end >= self.size
+            records = _read_ahead(records, int(workers)) if ahead else ((r, None) for r in records)
+            pos_ok = len(MCAP_MAGIC)
             while True:
                 try:
                     rec, unzipped = next(records)
+                    overrun = isinstance(rec, Chunk) and not ahead and _chunk_overruns(raw, pos_ok, rec)
                     inner = _chunk_messages(rec, on_schema, on_channel, unzipped) if isinstance(rec, Chunk) \
                         else None
                 except StopIteration:
                     return
                 except errors:
+                    damaged.append(min(pos_ok, self.valid_end))
+                    return
+                if overrun:  # what decoded of it is kept; the file is unreadable from its start on
+                    yield rec, inner
                     damaged.append(min(pos_ok, self.valid_end))
                     return
                 pos_ok = fh.tell()
