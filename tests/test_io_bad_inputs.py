@@ -15,6 +15,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from evperiscope.cli.main import main
@@ -215,3 +216,29 @@ def test_bad_config_value_gives_one_line_naming_the_field(capsys, tmp_path, smal
     p.write_text(toml)
     rc, err = _main(capsys, "run", small_raw, "--no-progress", "--config", p)
     _one_error(rc, err, needle)
+
+
+@pytest.mark.parametrize("compression", ["LZ4", "ZSTD", "NONE"])
+def test_bounded_mcap_reading_gives_what_mcap_gives(tmp_path, compression):
+    """Valid files read the same through the bounded chunk reading, streamed and seeked by log time."""
+    from mcap.reader import make_reader
+    from mcap.writer import CompressionType, Writer
+
+    from evperiscope.io.ros2.mcap_file import _McapFile
+
+    p = tmp_path / "c.mcap"
+    rng = np.random.default_rng(4)
+    with open(p, "wb") as f:
+        w = Writer(f, compression=getattr(CompressionType, compression), chunk_size=2000)
+        w.start()
+        sid = w.register_schema("std_msgs/msg/String", "ros2msg", b"string data")
+        cids = [w.register_channel(t, "cdr", sid) for t in ("/a", "/b")]
+        for i in range(300):
+            w.add_message(cids[i % 2], log_time=i * 1000, data=rng.bytes(40) + bytes(100), publish_time=i * 1000)
+        w.finish()
+    with open(p, "rb") as f:
+        ref = [(c.topic, m.log_time, m.data) for _, c, m in make_reader(f).iter_messages(log_time_order=False)]
+    got = [(t, ts, bytes(d)) for t, _, ts, d in _McapFile(p).messages(None)]
+    assert got == ref
+    seek = [(t, ts, bytes(d)) for t, _, ts, d in _McapFile(p).messages({"/b"}, start_ns=150_000)]
+    assert seek == [r for r in ref if r[0] == "/b" and r[1] >= 150_000]
