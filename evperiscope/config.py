@@ -183,7 +183,11 @@ def field_info(section: str, name: str) -> dict[str, Any]:
 
 
 def validate_value(section: str, name: str, value: Any) -> Any:
-    """Coerce ``value`` to the field's type and check its bounds; raise ConfigError otherwise."""
+    """``value`` as the field's type, checked; raise ConfigError naming the field otherwise.
+
+    Strict: a switch takes only true / false, a number is never a boolean or a string, an integer
+    field takes only integral values, and every number is finite and within the field's bounds.
+    """
     info = field_info(section, name)
     default = info["default"]
     is_bool = isinstance(value, bool) or type(value).__name__ == "bool_"  # numpy's bool too
@@ -193,8 +197,12 @@ def validate_value(section: str, name: str, value: Any) -> Any:
         return bool(value)
     if is_bool or not isinstance(value, numbers.Real):
         raise ConfigError(f"{section}.{name} must be a number, got {value!r}")
-    if not math.isfinite(value):
-        raise ConfigError(f"{section}.{name} must be finite, got {value!r}")
+    try:
+        finite = math.isfinite(value)
+    except OverflowError:  # an integer beyond any float
+        raise ConfigError(f"{section}.{name} is out of range, got {value!r}"[:200]) from None
+    if not finite:
+        raise ConfigError(f"{section}.{name} must be finite, got {value!r}"[:200])
     v: Any
     if isinstance(default, int):
         if float(value) != int(value):
