@@ -2,7 +2,7 @@
 
 from ._sections import register_sectioned
 
-SECTIONS = ["io", "sim", "pipeline", "viz", "mapping"]
+SECTIONS = ["io", "sim", "pipeline", "viz", "mapping", "fuzz"]
 
 
 def register(sub) -> None:
