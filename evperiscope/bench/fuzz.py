@@ -74,7 +74,7 @@ class FuzzResult:
     baseline: dict[str, dict[str, str]] = field(default_factory=dict)
     cap_bytes: int = 0
     wall_s: float = 0.0
-    restarts: Counter = field(default_factory=Counter)  # worker restarts by reason
+    restarts: Counter = field(default_factory=Counter)  # worker restarts by reason, format and command
     seconds: dict[tuple[str, str], float] = field(default_factory=dict)  # summed per (format, command)
 
     def bad(self, fmt: str | None = None) -> dict[str, int]:
@@ -226,7 +226,7 @@ class _Run:
             if seed >= 0:
                 self.result.seconds[(fmt, command)] = self.result.seconds.get((fmt, command), 0.0) + dt
             if why:
-                self.result.restarts[why] += 1
+                self.result.restarts[f"{why} ({fmt} {command})"] += 1
         if why:
             w.kill()
             w = _Worker(w.dir, self.warm([fmt]), self.result.cap_bytes)
@@ -285,15 +285,15 @@ def _baseline(run: _Run, formats, folder: Path) -> _Worker:
     """The first worker: warmed on every clean file, the cap set from its peak, the clean outcomes."""
     w = _Worker(folder / "w0", run.warm(formats), None)
     run.result.cap_bytes = int(w.ready.get("VmPeak", 0)) + run.opts.headroom
-    w.request({"cap": run.result.cap_bytes}, 30.0)
+    ans = w.request({"cap": run.result.cap_bytes}, 30.0)
+    run.base_threads, run.base_vm = int(w.ready.get("threads", 0)), int(ans.get("VmSize", 0))
     for fmt in formats:
         for command in COMMANDS:
             w, case = run.call(w, fmt, command, run.samples[fmt], -1, "none (the clean file)")
             run.result.baseline.setdefault(fmt, {})[command] = case.outcome if case.outcome == "clean" else \
                 f"{case.outcome}: {case.last_line}"
     ans = w.request({"cap": run.result.cap_bytes}, 30.0)  # a no-op that reports the settled figures
-    run.base_threads = int(w.ready.get("threads", 0))
-    run.base_vm = int(ans.get("VmSize", w.ready.get("VmSize", 0)))
+    run.base_vm = max(run.base_vm, int(ans.get("VmSize", 0)))
     return w
 
 

@@ -90,9 +90,10 @@ def _set_cap(cap: int) -> None:
 
 
 def _daemon_threads() -> int:
+    """Live daemon threads but tqdm's monitor (it comes and goes with the progress bars)."""
     import threading
 
-    return sum(1 for t in threading.enumerate() if t.daemon and t.is_alive())
+    return sum(1 for t in threading.enumerate() if t.daemon and t.is_alive() and t.name != "tqdm_monitor")
 
 
 def worker_main(config: str) -> None:

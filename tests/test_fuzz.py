@@ -1,0 +1,64 @@
+"""Mutated files of every format through ``info`` and ``run``: no traceback, hang, crash or balloon.
+
+One fuzz run (``evperiscope.bench.fuzz.run_fuzz``, seed 0, ``N`` cases per
+format, two workers) is shared by the per-format checks; a format stops at
+its first bad outcome so a failing one costs little.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from evperiscope.bench.fuzz import BAD, classify, run_fuzz
+from evperiscope.bench.fuzz_mutate import KINDS, mutate
+from evperiscope.bench.fuzz_samples import FORMATS
+
+N = 50
+# formats failing on this branch: `evperiscope bench fuzz 50 --seed 0 --timeout 10` (bad outcomes of 50)
+_SPAN = "a corrupted event time stretches the recording"
+XFAIL: dict[str, str] = {
+    "db3": f"run: 7 balloon (iter_windows bounds, {_SPAN}), 1 hang",
+    "ros1": f"run: 6 balloon (iter_windows bounds, {_SPAN}), 2 hang",
+    "hdf5": f"info: 1 traceback (h5py OSError, wrong B-tree signature); run: 10 balloon ({_SPAN}), 1 traceback",
+    "aedat4": f"info: 12 hang (dv-processing reader); run: 11 hang, 7 balloon ({_SPAN})",
+    "raw-evt2": f"run: 5 hang (appended garbage: {_SPAN} to 1e4-3e5 s, every empty window stepped)",
+    "raw-evt3": f"run: 7 hang (appended garbage: {_SPAN} to 500-1700 s, every empty window stepped)",
+}
+
+
+@pytest.fixture(scope="module")
+def fuzzed():
+    return run_fuzz(N, FORMATS, seed=0, timeout_s=10.0, jobs=2, stop_after=1)
+
+
+def _param(fmt: str):
+    marks = [pytest.mark.xfail(strict=True, reason=XFAIL[fmt])] if fmt in XFAIL else []
+    return pytest.param(fmt, marks=marks, id=fmt)
+
+
+@pytest.mark.parametrize("fmt", [_param(f) for f in FORMATS])
+def test_mutated_files_give_no_traceback_hang_crash_or_balloon(fuzzed, fmt):
+    assert fuzzed.baseline[fmt] == {"info": "clean", "run": "clean"}
+    first = [c for c in fuzzed.failures if c.format == fmt][:1]
+    assert fuzzed.bad(fmt) == {}, f"first bad case: {first}"
+    assert sum(sum(c.values()) for c in fuzzed.counts[fmt].values()) == 2 * N
+
+
+def test_mutations_are_seeded_and_every_kind_changes_the_file():
+    data = bytes(range(256)) * 64
+    assert mutate(data, "hdf5", 7) == mutate(data, "hdf5", 7)
+    assert mutate(data, "hdf5", 7) != mutate(data, "hdf5", 8)
+    for kind in KINDS:
+        out, what = mutate(data, "mcap-array", 3, kind)
+        assert out != data and what.split(":")[0] in (kind, "int" if kind == "length" else kind), (kind, what)
+
+
+def test_outcomes_follow_the_command_line_contract():
+    assert classify({"rc": 0}, "12 windows\n") == "clean"
+    assert classify({"rc": 0}, "warning: a.raw: truncated\n") == "warning"
+    assert classify({"rc": 1}, "evperiscope info: error: not a recording\n") == "error"
+    assert classify({"rc": 1, "exc": "KeyError"}, "Traceback (most recent call last):\nKeyError: 3\n") == "traceback"
+    assert classify({"rc": 1, "exc": "_ArrayMemoryError", "memory": True}, "Traceback ...") == "balloon"
+    assert classify({"hang": True}, "") == "hang"
+    assert classify({"signal": 11}, "Fatal Python error: Segmentation fault\n") == "crash"
+    assert classify({"signal": 6}, "terminate called after throwing an instance of 'std::bad_alloc'\n") == "balloon"
