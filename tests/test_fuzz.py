@@ -62,3 +62,11 @@ def test_outcomes_follow_the_command_line_contract():
     assert classify({"hang": True}, "") == "hang"
     assert classify({"signal": 11}, "Fatal Python error: Segmentation fault\n") == "crash"
     assert classify({"signal": 6}, "terminate called after throwing an instance of 'std::bad_alloc'\n") == "balloon"
+
+
+def test_bench_fuzz_refuses_an_unknown_format_in_one_line(capsys):
+    from evperiscope.cli.main import main
+
+    assert main(["bench", "fuzz", "3", "--formats", "mcap-array,zip"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown format 'zip'" in err[0]
