@@ -201,6 +201,7 @@ class _Run:
         self.lock = threading.Lock()
         self.base_threads = 0
         self.base_vm = 0
+        self.errors: list[BaseException] = []  # a driver thread's failure (a worker that cannot start)
 
     def warm(self, formats) -> list[list[str]]:
         return [_argv(c, self.samples[f], self.folder) for f in formats for c in COMMANDS]
@@ -277,6 +278,8 @@ def _drive(run: _Run, w: _Worker, todo: queue.Queue) -> None:
             run.record(cases, fmt, path)
             if run.opts.progress:
                 print(f"{fmt} {seed}: " + ", ".join(c.outcome for c in cases), file=sys.stderr, flush=True)
+    except BaseException as exc:  # noqa: BLE001 - handed to run_fuzz, which raises it
+        run.errors.append(exc)
     finally:
         w.kill()
 
@@ -322,6 +325,8 @@ def run_fuzz(n: int = 100, formats=FORMATS, seed: int = 0, timeout_s: float = 20
             t.start()
         for t in threads:
             t.join()
+    if run.errors:
+        raise run.errors[0]
     for fmt in formats:
         result.counts.setdefault(fmt, {c: Counter() for c in COMMANDS})
     result.failures.sort(key=lambda c: (formats.index(c.format), c.case_seed, COMMANDS.index(c.command)))
