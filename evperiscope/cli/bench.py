@@ -2,7 +2,7 @@
 
 from ._sections import register_sectioned
 
-SECTIONS = ["io", "sim", "pipeline", "viz", "mapping", "soak"]
+SECTIONS = ["io", "sim", "pipeline", "viz", "mapping", "soak", "fuzz"]
 
 
 def register(sub) -> None:
