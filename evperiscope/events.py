@@ -168,15 +168,23 @@ def reorder(chunks: Iterable[np.ndarray], buffer_us: int = 10_000,
         yield held if held_sorted else held[np.argsort(held["t"], kind="stable")]
 
 
+MAX_GAP_US = 2_000_000
+"""The longest run of empty windows :func:`iter_windows` yields before it skips to the next event: past
+that the track is long lost, and a corrupt timestamp could otherwise stretch a recording into billions of
+empty windows."""
+
+
 def iter_windows(chunks: Iterable[np.ndarray], window_us: int = 5000, t0_us: int | None = None,
                  t_end_us: int | None = None) -> Iterator[Window]:
     """Slice a time-sorted stream of event chunks into exact windows.
 
     Window ``k`` holds the events with ``t0 + k*w <= t < t0 + (k+1)*w``.
     ``t0_us`` defaults to the first event's timestamp. Windows with no events
-    are yielded too. If ``t_end_us`` is given, windows are yielded up to (and
-    including) the one containing ``t_end_us - 1`` even when events end
-    earlier. The last partial window is yielded as a full-length window.
+    are yielded too, for at most :data:`MAX_GAP_US` in a row: a longer gap
+    is skipped with a :class:`DataWarning` (the window indices keep counting
+    time). If ``t_end_us`` is given, windows are yielded up to (and including)
+    the one containing ``t_end_us - 1`` even when events end earlier, within
+    the same bound. The last partial window is yielded as a full-length window.
 
     Raises :class:`InputError` on an unsorted chunk (use :func:`reorder`).
     """
@@ -202,34 +210,54 @@ def iter_windows(chunks: Iterable[np.ndarray], window_us: int = 5000, t0_us: int
             chunk, t = chunk[keep:], t[keep:]
             if chunk.shape[0] == 0:
                 continue
-        # window index of every event boundary inside this chunk
-        last_k = (int(t[-1]) - t0) // w
-        if last_k == k:
-            pending.append(chunk)
-            continue
+        for kk, part in _window_parts(chunk, t, t0, w, k):
+            if kk != k:
+                yield Window(k, t0 + k * w, t0 + (k + 1) * w, concat([p for p in pending if p.shape[0]]))
+                pending = []
+                yield from _empty_windows(k + 1, kk, t0, w)
+                k = kk
+            pending.append(part)
+    if t0 is None:
+        if t0_us is None or t_end_us is None:
+            return
+        t0 = t0_us
+    yield Window(k, t0 + k * w, t0 + (k + 1) * w, concat([p for p in pending if p.shape[0]]))
+    if t_end_us is not None:
+        last_window = (int(t_end_us) - 1 - t0) // w
+        yield from _empty_windows(k + 1, min(last_window + 1, k + 1 + max(MAX_GAP_US // w, 1)), t0, w)
+
+
+def _window_parts(chunk: np.ndarray, t: np.ndarray, t0: int, w: int, k: int):
+    """``(window index, events)`` of a sorted chunk's runs, in order; the first may continue window ``k``."""
+    last_k = (int(t[-1]) - t0) // w
+    if last_k == k:
+        yield k, chunk
+        return
+    if last_k - k <= 4096:  # the usual case: few windows, one search over their bounds
         bounds = t0 + w * np.arange(k + 1, last_k + 1, dtype=np.int64)
         cuts = np.searchsorted(t, bounds, side="left")
         start = 0
         for j, c in enumerate(cuts):
             c = int(c)
-            pending.append(chunk[start:c])
-            kk = k + j
-            yield Window(kk, t0 + kk * w, t0 + (kk + 1) * w, concat([p for p in pending if p.shape[0]]))
-            pending = []
+            yield k + j, chunk[start:c]
             start = c
-        k = last_k
-        pending.append(chunk[start:])
-    if t0 is None:
-        if t0_us is None or t_end_us is None:
-            return
-        t0 = t0_us
-    last_window = k
-    if t_end_us is not None:
-        last_window = max(k, (int(t_end_us) - 1 - t0) // w)
-    for kk in range(k, last_window + 1):
-        ev = concat([p for p in pending if p.shape[0]]) if kk == k else empty_events(0)
-        yield Window(kk, t0 + kk * w, t0 + (kk + 1) * w, ev)
-        pending = []
+        yield last_k, chunk[start:]
+        return
+    ki = (t - t0) // w  # a long gap inside the chunk: only the windows that hold events
+    starts = np.concatenate(([0], np.flatnonzero(ki[1:] != ki[:-1]) + 1, [t.shape[0]]))
+    for a, b in zip(starts[:-1], starts[1:]):
+        yield int(ki[a]), chunk[a:b]
+
+
+def _empty_windows(k_from: int, k_to: int, t0: int, w: int) -> Iterator[Window]:
+    """Empty windows ``k_from .. k_to - 1``, for at most :data:`MAX_GAP_US` (then a warning)."""
+    n = k_to - k_from
+    cap = max(MAX_GAP_US // w, 1)
+    for kk in range(k_from, k_from + min(n, cap)):
+        yield Window(kk, t0 + kk * w, t0 + (kk + 1) * w, empty_events(0))
+    if n > cap:
+        warnings.warn(f"no event for {n * w * 1e-6:.3f} s from t = {(t0 + k_from * w) * 1e-6:.6f} s: "
+                      f"{n - cap} empty windows skipped", DataWarning, stacklevel=3)
 
 
 def rechunk_by_time(ev: np.ndarray, packet_us: int) -> Iterator[np.ndarray]:

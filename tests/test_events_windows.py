@@ -167,3 +167,26 @@ def test_clip_to_sensor_counts():
     stats = StreamStats()
     got = clip_to_sensor(ev, 640, 480, stats)
     assert got["t"].tolist() == [1, 2] and stats.out_of_bounds == 2
+
+
+def test_a_long_gap_is_skipped_with_a_warning_not_walked():
+    """A corrupt timestamp an hour ahead costs 2 s of empty windows and one warning, never 720,000 windows."""
+    import warnings
+
+    from evperiscope.errors import DataWarning
+    from evperiscope.events import EVENT_DTYPE, MAX_GAP_US, iter_windows
+
+    ev = np.zeros(4, dtype=EVENT_DTYPE)
+    ev["t"] = [0, 10, 3_600_000_000, 3_600_000_007]
+    for chunks in ([ev], [ev[:2], ev[2:]]):  # the gap inside one chunk, and between two
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            wins = list(iter_windows(chunks, window_us=5000))
+        assert len(wins) == 1 + MAX_GAP_US // 5000 + 1
+        assert [len(w) for w in (wins[0], wins[-1])] == [2, 2]
+        assert wins[-1].index == 3_600_000_000 // 5000 and wins[-1].t0_us == 3_600_000_000
+        assert sum(issubclass(c.category, DataWarning) for c in caught) == 1
+    with warnings.catch_warnings(record=True):
+        warnings.simplefilter("always")
+        tail = list(iter_windows([ev[:2]], window_us=5000, t_end_us=10**15))
+    assert len(tail) == 1 + MAX_GAP_US // 5000
