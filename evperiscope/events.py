@@ -168,6 +168,10 @@ def reorder(chunks: Iterable[np.ndarray], buffer_us: int = 10_000,
         yield held if held_sorted else held[np.argsort(held["t"], kind="stable")]
 
 
+MAX_EVENT_T_US = 1 << 62
+"""Events with ``|t|`` beyond this (about 146,000 years) are dropped by :func:`iter_windows` with a
+warning: only a corrupt timestamp gets there, and window ends past it would overflow int64."""
+
 MAX_GAP_US = 2_000_000
 """The longest run of empty windows :func:`iter_windows` yields before it skips to the next event: past
 that the track is long lost, and a corrupt timestamp could otherwise stretch a recording into billions of
@@ -203,6 +207,10 @@ def iter_windows(chunks: Iterable[np.ndarray], window_us: int = 5000, t0_us: int
         if t[0] < last_t or (n > 1 and np.any(t[1:] < t[:-1])):
             raise InputError("events are not sorted by time; pass the stream through events.reorder()")
         last_t = int(t[-1])
+        if t[0] < -MAX_EVENT_T_US or last_t > MAX_EVENT_T_US:
+            chunk, t = _plausible(chunk, t)
+            if chunk.shape[0] == 0:
+                continue
         if t0 is None:
             t0 = int(t[0])
         if t[0] < t0:
@@ -225,6 +233,15 @@ def iter_windows(chunks: Iterable[np.ndarray], window_us: int = 5000, t0_us: int
     if t_end_us is not None:
         last_window = (int(t_end_us) - 1 - t0) // w
         yield from _empty_windows(k + 1, min(last_window + 1, k + 1 + max(MAX_GAP_US // w, 1)), t0, w)
+
+
+def _plausible(chunk: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The part of a sorted chunk within ``[-MAX_EVENT_T_US, MAX_EVENT_T_US]``, with a warning."""
+    a = int(np.searchsorted(t, -MAX_EVENT_T_US, side="left"))
+    b = int(np.searchsorted(t, MAX_EVENT_T_US, side="right"))
+    warnings.warn(f"{a + t.shape[0] - b} events with impossible timestamps (|t| > 2^62 us) dropped",
+                  DataWarning, stacklevel=3)
+    return chunk[a:b], t[a:b]
 
 
 def _window_parts(chunk: np.ndarray, t: np.ndarray, t0: int, w: int, k: int):

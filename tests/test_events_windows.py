@@ -190,3 +190,19 @@ def test_a_long_gap_is_skipped_with_a_warning_not_walked():
         warnings.simplefilter("always")
         tail = list(iter_windows([ev[:2]], window_us=5000, t_end_us=10**15))
     assert len(tail) == 1 + MAX_GAP_US // 5000
+
+
+def test_impossible_timestamps_are_dropped_with_a_warning():
+    """A timestamp near the int64 limit (a flipped high bit) is dropped: window ends must not overflow."""
+    import warnings
+
+    from evperiscope.errors import DataWarning
+    from evperiscope.events import EVENT_DTYPE, iter_windows
+
+    ev = np.zeros(3, dtype=EVENT_DTYPE)
+    ev["t"] = [0, 10, np.iinfo(np.int64).max - 3]
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        wins = list(iter_windows([ev], window_us=5000))
+    assert [len(w) for w in wins] == [2]
+    assert any(issubclass(c.category, DataWarning) and "impossible" in str(c.message) for c in caught)

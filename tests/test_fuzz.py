@@ -14,16 +14,6 @@ from evperiscope.bench.fuzz_mutate import KINDS, mutate
 from evperiscope.bench.fuzz_samples import FORMATS
 
 N = 50
-# formats failing on this branch: `evperiscope bench fuzz 50 --seed 0 --timeout 10` (bad outcomes of 50)
-_SPAN = "a corrupted event time stretches the recording"
-XFAIL: dict[str, str] = {
-    "db3": f"run: 7 balloon (iter_windows bounds, {_SPAN}), 1 hang",
-    "ros1": f"run: 6 balloon (iter_windows bounds, {_SPAN}), 2 hang",
-    "hdf5": f"info: 1 traceback (h5py OSError, wrong B-tree signature); run: 10 balloon ({_SPAN}), 1 traceback",
-    "aedat4": f"info: 12 hang (dv-processing reader); run: 11 hang, 7 balloon ({_SPAN})",
-    "raw-evt2": f"run: 5 hang (appended garbage: {_SPAN} to 1e4-3e5 s, every empty window stepped)",
-    "raw-evt3": f"run: 7 hang (appended garbage: {_SPAN} to 500-1700 s, every empty window stepped)",
-}
 
 
 @pytest.fixture(scope="module")
@@ -31,12 +21,7 @@ def fuzzed():
     return run_fuzz(N, FORMATS, seed=0, timeout_s=10.0, jobs=2, stop_after=1)
 
 
-def _param(fmt: str):
-    marks = [pytest.mark.xfail(strict=True, reason=XFAIL[fmt])] if fmt in XFAIL else []
-    return pytest.param(fmt, marks=marks, id=fmt)
-
-
-@pytest.mark.parametrize("fmt", [_param(f) for f in FORMATS])
+@pytest.mark.parametrize("fmt", FORMATS)
 def test_mutated_files_give_no_traceback_hang_crash_or_balloon(fuzzed, fmt):
     assert fuzzed.baseline[fmt] == {"info": "clean", "run": "clean"}
     first = [c for c in fuzzed.failures if c.format == fmt][:1]
