@@ -109,7 +109,7 @@ class _ScannedBag:
 
     def _chunk_records(self, buf, topics, start_ns, count):
         for fields, d0, d1, _ in _records(buf, 0, len(buf)):
-            op = fields.get("op", b"\x00")[0]
+            op = (fields.get("op") or b"\x00")[0]
             if op == _OP_CONNECTION:
                 self._on_conn(buf, fields, d0, d1)
             elif op == _OP_MSG:
@@ -149,7 +149,7 @@ class _ScannedBag:
                 dlen = int.from_bytes(fh.read(4), "little")
                 if pos + 8 + hlen + dlen > self.size:
                     break
-                op = fields.get("op", b"\x00")[0]
+                op = (fields.get("op") or b"\x00")[0]
                 if op == _OP_CHUNK:
                     try:
                         buf = memoryview(_decompress(fields.get("compression", b"none"), fh.read(dlen)))
