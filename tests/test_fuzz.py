@@ -58,6 +58,6 @@ def test_bench_fuzz_refuses_an_unknown_format_in_one_line(capsys):
 
 
 def test_cases_found_at_a_thousand_per_format_stay_fixed():
-    """Bad outcomes of the 1,000-per-format run, replayed by case seed (a ROS 1 record with an empty op)."""
-    got = run_fuzz(0, ["ros1"], timeout_s=10.0, cases=[127])
+    """Bad outcomes of the 1,000-per-format run, replayed by case seed (ROS 1: an empty op, no conn field)."""
+    got = run_fuzz(0, ["ros1"], timeout_s=10.0, cases=[127, 473])
     assert got.bad("ros1") == {}, got.failures

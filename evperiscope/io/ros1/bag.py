@@ -99,7 +99,10 @@ class _ScannedBag:
                              f"in its {self.size} bytes")
 
     def _on_conn(self, buf, fields: dict[str, bytes], d0: int, d1: int) -> None:
-        cid = int.from_bytes(fields["conn"], "little")
+        conn = fields.get("conn")
+        if conn is None or len(conn) != 4:  # a damaged connection record: its messages go unread
+            return
+        cid = int.from_bytes(conn, "little")
         if cid in self.conns:
             return
         inner = _record_header(buf[d0:d1])
