@@ -141,8 +141,9 @@ def test_encoder_and_decoder_round_trip_and_refuse_bad_flatbuffers():
     body[28:32] = struct.pack("<I", 1 << 30)  # the vector's length: far past the buffer
     with pytest.raises(StreamFormatError, match="overrun"):
         decode_event_packet(body)
+    WRONG_ID = b"EVTZ"  # a flatbuffer file identifier that is not the event packet's
     with pytest.raises(StreamFormatError, match="identifier"):
-        decode_event_packet(bytearray(pkt[8:16]) + b"XXXX" + pkt[20:])
+        decode_event_packet(bytearray(pkt[8:16]) + WRONG_ID + pkt[20:])
     with pytest.raises(StreamFormatError, match="resolution"):
         parse_io_header(encode_io_header(100_000, 10))
 

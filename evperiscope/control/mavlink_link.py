@@ -112,6 +112,18 @@ class LinkError(EVPeriscopeError):
     """The MAVLink vehicle cannot be reached or refused a command."""
 
 
+def drain_messages(conn, handle) -> None:
+    """Hand every message already waiting on a pymavlink connection to ``handle``, without blocking."""
+    while True:
+        try:
+            msg = conn.recv_match(blocking=False)
+        except (OSError, ValueError):
+            return
+        if msg is None:
+            return
+        handle(msg)
+
+
 def pin_udp_socket(conn) -> None:
     """Keep a UDP connection's socket to its own address and peer; other connections are left as they are.
 
@@ -394,14 +406,8 @@ class MavlinkLink:
     def _receive(self) -> None:
         """Handle everything waiting: over UDP datagram by datagram, each from a known source address."""
         if not self._udp:
-            while True:
-                try:
-                    msg = self.conn.recv_match(blocking=False)
-                except (OSError, ValueError):
-                    return
-                if msg is None:
-                    return
-                self._accept(msg, None)
+            drain_messages(self.conn, lambda msg: self._accept(msg, None))
+            return
         while True:
             try:
                 data, addr = self.conn.port.recvfrom(mavutil.UDP_MAX_PACKET_LEN)

@@ -45,7 +45,8 @@ from collections import deque
 
 import numpy as np
 
-from .mavlink_link import MODE_CODES, command_from_setpoint, mavlink2, mavutil, pin_udp_socket, px4_custom_mode
+from .mavlink_link import (MODE_CODES, command_from_setpoint, drain_messages, mavlink2, mavutil, pin_udp_socket,
+                           px4_custom_mode)
 from ..geometry import euler_zyx_from_rot
 from ..messages import VehicleAction, VelocityCommand
 
@@ -200,14 +201,7 @@ class SimVehicle:
             time.sleep(dt)
 
     def _drain(self) -> None:
-        while True:
-            try:
-                msg = self.conn.recv_match(blocking=False)
-            except (OSError, ValueError):
-                return
-            if msg is None:
-                return
-            self._handle(msg)
+        drain_messages(self.conn, self._handle)
 
     def _housekeeping(self, now: float) -> None:
         if self.mode == "offboard" and now - self._setpoint_wall > self.offboard_timeout_s:
